@@ -1,0 +1,16 @@
+"""cvdeeppt: the Deep-PT sparse point tracker as an OpenCV drop-in."""
+from .api import InputError, calcOpticalFlowDeep, goodFeaturesToTrackDeep
+from .tracker import DEFAULTS, DeepTracker
+from .weights import WeightsError, load_pretrained
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DEFAULTS",
+    "DeepTracker",
+    "InputError",
+    "WeightsError",
+    "calcOpticalFlowDeep",
+    "goodFeaturesToTrackDeep",
+    "load_pretrained",
+]

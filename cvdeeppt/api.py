@@ -1,0 +1,308 @@
+"""The OpenCV-shaped entry points: numpy in, numpy out, cv2's argument names and layouts."""
+from __future__ import annotations
+
+import threading
+
+import cv2
+import numpy as np
+
+from .tracker import DeepTracker
+
+__all__ = ["InputError", "calcOpticalFlowDeep", "get_tracker", "goodFeaturesToTrackDeep"]
+
+_DEFAULT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+_MAX_LEVEL_LIMIT = 16
+
+
+class InputError(TypeError, ValueError):
+    """A bad argument: names it, says what was expected and what came.
+
+    Subclasses both ``TypeError`` and ``ValueError`` so either ``except`` clause catches it; every
+    input check of cvdeeppt raises this one class.
+    """
+
+
+_trackers: dict[tuple, DeepTracker] = {}
+_trackers_lock = threading.Lock()
+
+
+def get_tracker(model="deeppt", device=None) -> DeepTracker:
+    """The shared :class:`~cvdeeppt.tracker.DeepTracker` for ``(model, device)`` (built once)."""
+    key = (model if isinstance(model, str) else id(model), str(device))
+    with _trackers_lock:
+        tracker = _trackers.get(key)
+        if tracker is None:
+            tracker = DeepTracker(model, device)
+            _trackers[key] = tracker
+    return tracker
+
+
+def _describe(x) -> str:
+    if isinstance(x, np.ndarray):
+        return f"array of shape {x.shape} and dtype {x.dtype}"
+    return f"{type(x).__name__} {x!r}"[:120]
+
+
+def _gray(name: str, img) -> np.ndarray:
+    """Check a cv2 image argument; return a contiguous (H, W) uint8 grey copy or view."""
+    if not isinstance(img, np.ndarray):
+        raise InputError(f"{name}: expected a numpy uint8 image of shape (H, W) or (H, W, 3), got {_describe(img)}")
+    if img.dtype != np.uint8:
+        raise InputError(f"{name}: expected dtype uint8 (8-bit image), got {_describe(img)}")
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
+        raise InputError(f"{name}: expected shape (H, W) grey or (H, W, 3) BGR, got {_describe(img)}")
+    if img.shape[0] < 1 or img.shape[1] < 1:
+        raise InputError(f"{name}: expected a non-empty image, got {_describe(img)}")
+    if img.ndim == 3:
+        return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_BGR2GRAY)
+    return np.ascontiguousarray(img)
+
+
+def _points(name: str, pts) -> np.ndarray:
+    """Check a cv2 point array: float32 (N, 2), (N, 1, 2) or (1, N, 2); return (N, 2) float32."""
+    if not isinstance(pts, np.ndarray):
+        raise InputError(f"{name}: expected a float32 array of shape (N, 2), (N, 1, 2) or (1, N, 2), "
+                         f"got {_describe(pts)}")
+    if pts.dtype != np.float32:
+        raise InputError(f"{name}: expected dtype float32 (as cv2.calcOpticalFlowPyrLK), got {_describe(pts)}")
+    ok = (pts.ndim == 2 and pts.shape[1] == 2) or (pts.ndim == 3 and pts.shape[2] == 2
+                                                   and (pts.shape[1] == 1 or pts.shape[0] == 1))
+    if not ok:
+        raise InputError(f"{name}: expected shape (N, 2), (N, 1, 2) or (1, N, 2), got {_describe(pts)}")
+    return pts.reshape(-1, 2)
+
+
+def _int(name: str, value, low: int, high: int | None = None) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise InputError(f"{name}: expected an int, got {_describe(value)}")
+    if value < low or (high is not None and value > high):
+        rng = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise InputError(f"{name}: expected an int {rng}, got {value}")
+    return int(value)
+
+
+def _win_size(win) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in win)
+        if w != win[0] or h != win[1]:
+            raise ValueError
+    except (TypeError, ValueError):
+        raise InputError(f"winSize: expected a pair of ints (width, height), got {_describe(win)}") from None
+    if w < 3 or h < 3:
+        raise InputError(f"winSize: expected both sides >= 3 (as cv2), got {(w, h)}")
+    return w, h
+
+
+def _criteria(crit) -> tuple:
+    try:
+        kind, count, eps = crit
+        return int(kind), int(count), float(eps)
+    except (TypeError, ValueError):
+        raise InputError(f"criteria: expected a tuple (type, maxCount, epsilon), got {_describe(crit)}") from None
+
+
+def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, err=None, winSize=(21, 21),
+                        maxLevel=3, criteria=_DEFAULT_CRITERIA, flags=0, minEigThreshold=1e-4, *,
+                        model="deeppt", device=None):
+    """Track sparse points with Deep-PT; a drop-in for ``cv2.calcOpticalFlowPyrLK``.
+
+    Parameters
+    ----------
+    prevImg, nextImg : ndarray
+        ``(H, W)`` grey or ``(H, W, 3)`` BGR uint8, the same shape and type. Not modified.
+    prevPts : ndarray
+        ``(N, 2)``, ``(N, 1, 2)`` or ``(1, N, 2)`` float32, (x, y) pixels, (0, 0) the centre of the
+        top-left pixel. Not modified.
+    nextPts : ndarray, optional
+        With ``cv2.OPTFLOW_USE_INITIAL_FLOW`` in ``flags``: the initial guesses, the same size as
+        ``prevPts`` (required then). When it is a float32 array of prevPts' shape it is also the
+        output buffer, as in cv2.
+    status, err : ndarray, optional
+        Output buffers ``(N, 1)`` uint8 / float32, written when given with that shape and dtype.
+    winSize : (int, int)
+        Window of the final Lucas-Kanade refinement (seeded by the deep estimate, kept only where it
+        moves the point at most 1 px). The deep search window is fixed: +-18 px per pyramid level.
+    maxLevel : int
+        Pyramid levels above the image, as in cv2 (0 = none); level L searches +-18 px at scale
+        ``2**-L``, so 3 levels reach about +-144 px. Reduced while a level would be under 24 px.
+    criteria : (type, maxCount, epsilon)
+        Termination of the Lucas-Kanade refinement.
+    flags : int
+        ``cv2.OPTFLOW_USE_INITIAL_FLOW`` seeds the search from ``nextPts``;
+        ``cv2.OPTFLOW_LK_GET_MIN_EIGENVALS`` makes ``err`` KLT's minimum-eigenvalue measure of each
+        point's ``winSize`` neighbourhood (as cv2 returns it) instead of ``1 - score``.
+    minEigThreshold : float
+        Passed to the Lucas-Kanade refinement: where its measure is below, the refinement is skipped
+        (the deep estimate stays).
+    model : str
+        Packaged weights to use (``"deeppt"``).
+    device : None, "cpu", "cuda" or "auto"
+        Where the network runs; ``None`` is the CPU.
+
+    Returns
+    -------
+    nextPts : ndarray
+        float32, the shape of ``prevPts``. Points that are not finite or lie outside the image come
+        back as given with status 0.
+    status : ndarray
+        ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
+        window, its tracking score at least 0.5), else 0.
+    err : ndarray
+        ``(N, 1)`` float32: ``1 - score`` in [0, 1] (0 for points that were not tracked at all).
+    Empty ``prevPts`` returns ``(None, None, None)``, as cv2.
+
+    Raises
+    ------
+    InputError
+        For a bad argument (a ``TypeError`` and ``ValueError``), naming it.
+    """
+    prev = _gray("prevImg", prevImg)
+    nxt = _gray("nextImg", nextImg)
+    if prevImg.shape != nextImg.shape:
+        raise InputError(f"nextImg: expected the shape of prevImg {prevImg.shape}, got {nextImg.shape}")
+    pts = _points("prevPts", prevPts)
+    flags = _int("flags", flags, 0)
+    level = _int("maxLevel", maxLevel, 0, _MAX_LEVEL_LIMIT)
+    win = _win_size(winSize)
+    crit = _criteria(criteria)
+    try:
+        min_eig = float(minEigThreshold)
+    except (TypeError, ValueError):
+        raise InputError(f"minEigThreshold: expected a float, got {_describe(minEigThreshold)}") from None
+    guess = None
+    if flags & cv2.OPTFLOW_USE_INITIAL_FLOW:
+        if nextPts is None:
+            raise InputError("nextPts: OPTFLOW_USE_INITIAL_FLOW needs nextPts with the initial guesses, got None")
+        guess = _points("nextPts", nextPts)
+        if len(guess) != len(pts):
+            raise InputError(f"nextPts: expected {len(pts)} points (as prevPts) with OPTFLOW_USE_INITIAL_FLOW, "
+                             f"got {len(guess)}")
+    if len(pts) == 0:
+        return None, None, None
+    result = get_tracker(model, device).track(
+        prev, nxt, pts, None if guess is None else guess.copy(), level, win, crit, min_eig,
+        min_eigenvalues=bool(flags & cv2.OPTFLOW_LK_GET_MIN_EIGENVALS))
+    n = len(pts)
+    out_pts = result.points.reshape(prevPts.shape)
+    out_status = result.found.astype(np.uint8).reshape(n, 1)
+    if flags & cv2.OPTFLOW_LK_GET_MIN_EIGENVALS:
+        out_err = result.min_eig.reshape(n, 1)
+    else:
+        out_err = np.where(result.found | (result.score > 0), 1.0 - result.score, 0.0).astype(np.float32)
+        out_err = out_err.reshape(n, 1)
+    return (_into(nextPts, out_pts), _into(status, out_status), _into(err, out_err))
+
+
+def _into(buffer, value: np.ndarray) -> np.ndarray:
+    """Write ``value`` into a caller's output buffer when it fits exactly (as cv2), else return it."""
+    if isinstance(buffer, np.ndarray) and buffer.shape == value.shape and buffer.dtype == value.dtype \
+            and buffer.flags.writeable:
+        buffer[...] = value
+        return buffer
+    return value
+
+
+def goodFeaturesToTrackDeep(image, maxCorners, qualityLevel, minDistance, corners=None, mask=None,
+                            blockSize=3, useHarrisDetector=False, k=0.04, *, model="deeppt", device=None):
+    """Points that Deep-PT will track well; a drop-in for ``cv2.goodFeaturesToTrack``.
+
+    The detector head is swept over the image (one trackability value per pixel), local maxima are
+    kept by 3x3 non-maximum suppression, those below ``qualityLevel`` times the best are dropped,
+    then the strongest are taken greedily at least ``minDistance`` apart.
+
+    Parameters
+    ----------
+    image : ndarray
+        ``(H, W)`` grey or ``(H, W, 3)`` BGR uint8 (cv2 takes grey only; colour is converted).
+    maxCorners : int
+        At most this many points; ``<= 0`` means no limit.
+    qualityLevel : float
+        In (0, 1]: relative to the best trackability of the image.
+    minDistance : float
+        Minimum Euclidean distance between returned points, px.
+    corners : ignored
+        Kept for cv2's positional order; the result is always a new array.
+    mask : ndarray, optional
+        ``(H, W)`` uint8; points only where it is non-zero.
+    blockSize, useHarrisDetector, k : accepted and ignored
+        The learned detector replaces the structure tensor.
+
+    Returns
+    -------
+    corners : ndarray or None
+        ``(N, 1, 2)`` float32 (x, y), strongest first; ``None`` when nothing is found.
+    """
+    gray = _gray("image", image)
+    max_corners = _int("maxCorners", maxCorners, -(2 ** 31))
+    try:
+        quality = float(qualityLevel)
+        min_dist = float(minDistance)
+    except (TypeError, ValueError):
+        raise InputError(f"qualityLevel/minDistance: expected floats, got {_describe(qualityLevel)}, "
+                         f"{_describe(minDistance)}") from None
+    if not (0 < quality <= 1):
+        raise InputError(f"qualityLevel: expected a float in (0, 1], got {quality}")
+    if not (min_dist >= 0) or not np.isfinite(min_dist):
+        raise InputError(f"minDistance: expected a finite float >= 0, got {min_dist}")
+    if mask is not None:
+        if not isinstance(mask, np.ndarray) or mask.dtype != np.uint8 or mask.shape != gray.shape:
+            raise InputError(f"mask: expected uint8 of shape {gray.shape}, got {_describe(mask)}")
+    prob = get_tracker(model, device).trackability(gray)
+    return _select(prob, max_corners, quality, min_dist, mask)
+
+
+def _select(prob: np.ndarray, max_corners: int, quality: float, min_dist: float, mask) -> np.ndarray | None:
+    """3x3 NMS, quality threshold, mask and greedy minimum distance on an (H, W) response map."""
+    import torch
+    from kornia.geometry.subpix import nms2d
+
+    resp = torch.from_numpy(prob)[None, None]
+    peaks = nms2d(resp, (3, 3), mask_only=True)[0, 0].numpy()
+    valid = peaks & (prob > 0)
+    if mask is not None:
+        valid &= mask > 0
+    if not valid.any():
+        return None
+    best = prob[valid].max()
+    valid &= prob >= quality * best
+    ys, xs = np.nonzero(valid)
+    order = np.argsort(-prob[ys, xs], kind="stable")
+    ys, xs = ys[order], xs[order]
+    limit = max_corners if max_corners > 0 else len(xs)
+    if min_dist <= 0:
+        keep = np.arange(min(limit, len(xs)))
+    else:
+        keep = _spread(xs, ys, min_dist, limit)
+    if len(keep) == 0:
+        return None
+    return np.stack([xs[keep], ys[keep]], 1).astype(np.float32)[:, None, :]
+
+
+def _spread(xs: np.ndarray, ys: np.ndarray, min_dist: float, limit: int) -> np.ndarray:
+    """Greedy selection (in the given order) of points at least ``min_dist`` apart, via a grid."""
+    cell = min_dist
+    grid: dict[tuple[int, int], list[int]] = {}
+    keep: list[int] = []
+    d2 = min_dist * min_dist
+    for i in range(len(xs)):
+        gx, gy = int(xs[i] // cell), int(ys[i] // cell)
+        close = False
+        for ox in (-1, 0, 1):
+            for oy in (-1, 0, 1):
+                for j in grid.get((gx + ox, gy + oy), ()):
+                    if (xs[j] - xs[i]) ** 2 + (ys[j] - ys[i]) ** 2 < d2:
+                        close = True
+                        break
+                if close:
+                    break
+            if close:
+                break
+        if close:
+            continue
+        grid.setdefault((gx, gy), []).append(i)
+        keep.append(i)
+        if len(keep) >= limit:
+            break
+    return np.asarray(keep, dtype=np.int64)

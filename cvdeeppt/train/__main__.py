@@ -1,0 +1,46 @@
+"""``python -m cvdeeppt.train``: train (or resume) the three Deep-PT stages."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+from .loop import TrainConfig, train
+
+
+def _triple(kind):
+    def parse(text: str):
+        parts = [kind(p) for p in text.split(",")]
+        if len(parts) != 3:
+            raise argparse.ArgumentTypeError(f"expected three comma-separated values, got {text!r}")
+        return tuple(parts)
+    return parse
+
+
+def main(argv=None) -> None:
+    d = TrainConfig()
+    p = argparse.ArgumentParser(prog="python -m cvdeeppt.train", description=__doc__)
+    p.add_argument("--out", default=d.out, help="run folder: checkpoint.pt, train.log, deeppt.pt")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--channels", type=int, default=d.channels)
+    p.add_argument("--out-channels", type=int, default=d.out_channels)
+    p.add_argument("--batch-pairs", type=int, default=d.batch_pairs)
+    p.add_argument("--points", type=int, default=d.points)
+    p.add_argument("--size", type=int, default=d.size)
+    p.add_argument("--steps", type=_triple(int), default=d.steps, help="steps of stages 1,2,3")
+    p.add_argument("--minutes", type=_triple(float), default=d.minutes, help="time bound of stages 1,2,3")
+    p.add_argument("--lr", type=_triple(float), default=d.lr)
+    p.add_argument("--sigma", type=float, default=d.sigma)
+    p.add_argument("--workers", type=int, default=d.workers)
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--device", default=d.device, choices=["cpu", "cuda", "auto"])
+    p.add_argument("--kitti-root", default=None, help="KITTI 2012/2015 folder with training/ to mix in")
+    p.add_argument("--kitti-share", type=float, default=d.kitti_share)
+    args = p.parse_args(argv)
+    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+                         if hasattr(args, f.name)})
+    path = train(cfg)
+    print(f"weights written to {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,323 @@
+"""Synthetic training pairs with exact ground truth (and optional real KITTI flow).
+
+A pair is cut from a base image (scikit-image's bundled samples, which load offline, and
+procedural textures): frame t+1 ``I(p) = base(A p)`` and frame t ``J(q) = base(A B(q))``, where
+``A`` is a random similarity (crop scale, rotation, position) and ``B`` a homography plus a smooth
+deformation. The true position in frame t+1 of a query pixel ``q`` of frame t is therefore exactly
+``B(q)``; both frames are sampled straight from the base image, so neither is interpolated twice.
+Occluders are pasted into either frame, specular highlights are painted at the same image position in
+both frames (they do not move with the surface), and each frame gets its own photometric change,
+blur, motion blur, plasma shading, noise and JPEG (kornia).
+"""
+from __future__ import annotations
+
+import glob
+import os
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from ..model import RADIUS, RECEPTIVE_FIELD
+
+__all__ = ["PairBatch", "SyntheticPairs", "base_images", "read_kitti_flow", "kitti_pairs"]
+
+HALF_RF = RECEPTIVE_FIELD // 2  # 9
+
+_SKIMAGE_SAMPLES = (
+    "astronaut", "brick", "camera", "cat", "coffee", "coins", "grass", "gravel", "horse",
+    "hubble_deep_field", "immunohistochemistry", "moon", "page", "rocket", "text", "retina", "cell",
+    "clock", "colorwheel", "shepp_logan_phantom",
+)
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    img = np.asarray(img)
+    if img.dtype == bool:
+        img = img.astype(np.uint8) * 255
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[..., :3].astype(np.uint8), cv2.COLOR_RGB2GRAY)
+    if img.dtype != np.uint8:
+        img = cv2.normalize(img.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    return img
+
+
+def _procedural(rng: np.random.Generator, size: int = 512) -> np.ndarray:
+    """Multi-octave value noise with random strokes, rectangles and blobs (man-made and organic)."""
+    img = np.zeros((size, size), np.float32)
+    for octave in range(1, 7):
+        n = 2 ** octave
+        layer = cv2.resize(rng.standard_normal((n, n)).astype(np.float32), (size, size),
+                           interpolation=cv2.INTER_CUBIC)
+        img += layer * rng.uniform(0.2, 1.0) / octave ** rng.uniform(0.3, 1.2)
+    img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX)
+    for _ in range(rng.integers(0, 40)):
+        kind = rng.integers(3)
+        colour = float(rng.uniform(0, 255))
+        p = rng.integers(0, size, 2)
+        if kind == 0:
+            q = rng.integers(0, size, 2)
+            cv2.line(img, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), colour, int(rng.integers(1, 6)))
+        elif kind == 1:
+            q = p + rng.integers(5, 80, 2)
+            cv2.rectangle(img, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), colour, -1)
+        else:
+            axes = (int(rng.integers(3, 40)), int(rng.integers(3, 40)))
+            cv2.ellipse(img, (int(p[0]), int(p[1])), axes, float(rng.uniform(0, 180)), 0, 360, colour, -1)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def base_images(seed: int = 0, n_procedural: int = 12) -> list[np.ndarray]:
+    """Grey uint8 base images: scikit-image's offline samples plus seeded procedural textures."""
+    import skimage.data
+
+    images = []
+    for name in _SKIMAGE_SAMPLES:
+        try:
+            images.append(_gray(getattr(skimage.data, name)()))
+        except Exception:  # a sample that would need a download is skipped
+            continue
+    try:
+        left, right, _ = skimage.data.stereo_motorcycle()
+        images += [_gray(left), _gray(right)]
+    except Exception:
+        pass
+    rng = np.random.default_rng(seed)
+    images += [_procedural(rng) for _ in range(n_procedural)]
+    return images
+
+
+def read_kitti_flow(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """KITTI flow PNG -> ``(flow (H, W, 2) float32, valid (H, W) bool)``; u = (R - 2^15) / 64."""
+    raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 3 or raw.dtype != np.uint16:
+        raise ValueError(f"{path}: expected a 16-bit 3-channel KITTI flow PNG")
+    bgr = raw.astype(np.float32)
+    flow = np.stack([(bgr[..., 2] - 2 ** 15) / 64.0, (bgr[..., 1] - 2 ** 15) / 64.0], -1)
+    return flow, raw[..., 0] > 0
+
+
+def kitti_pairs(root: str) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """All ``(frame_t, frame_t1, flow, valid)`` of a KITTI 2012/2015 training folder (grey uint8)."""
+    training = os.path.join(root, "training") if os.path.isdir(os.path.join(root, "training")) else root
+    flow_dir = next((os.path.join(training, d) for d in ("flow_occ", "flow_noc")
+                     if os.path.isdir(os.path.join(training, d))), None)
+    img_dir = next((os.path.join(training, d) for d in ("image_2", "colored_0", "image_0")
+                    if os.path.isdir(os.path.join(training, d))), None)
+    if flow_dir is None or img_dir is None:
+        raise FileNotFoundError(f"--kitti-root {root!r}: expected training/flow_occ (or flow_noc) and "
+                                "training/image_2 (or colored_0, image_0)")
+    pairs = []
+    for flow_path in sorted(glob.glob(os.path.join(flow_dir, "*_10.png"))):
+        stem = os.path.basename(flow_path)[:-len("_10.png")]
+        a = cv2.imread(os.path.join(img_dir, f"{stem}_10.png"), cv2.IMREAD_GRAYSCALE)
+        b = cv2.imread(os.path.join(img_dir, f"{stem}_11.png"), cv2.IMREAD_GRAYSCALE)
+        if a is None or b is None:
+            continue
+        flow, valid = read_kitti_flow(flow_path)
+        pairs.append((a, b, flow, valid))
+    if not pairs:
+        raise FileNotFoundError(f"--kitti-root {root!r}: no readable NNNNNN_10.png flow files")
+    return pairs
+
+
+@dataclass
+class PairBatch:
+    """A batch of training pairs.
+
+    frame_t, frame_t1 : (B, 1, S, S) float32 grey levels in [0, 255]
+    query : (B, K, 2) int64 pixel (x, y) of frame t, inside the region whose whole search window fits
+    truth : (B, K, 2) float32 true (x, y) in frame t+1
+    visible : (B, K) bool, False where the point is occluded in frame t+1 or covered in frame t
+    """
+
+    frame_t: torch.Tensor
+    frame_t1: torch.Tensor
+    query: torch.Tensor
+    truth: torch.Tensor
+    visible: torch.Tensor
+
+
+def _homography(rng: np.random.Generator, size: int) -> np.ndarray:
+    c = size / 2.0
+    if rng.random() < 0.4:
+        shift = rng.uniform(-3, 3, 2)
+    else:
+        shift = rng.uniform(-16, 16, 2)
+    angle = np.deg2rad(rng.normal(0, 6))
+    scale = np.exp(rng.uniform(-0.22, 0.22))
+    aniso = np.exp(rng.normal(0, 0.05))
+    shear = rng.normal(0, 0.04)
+    ca, sa = np.cos(angle) * scale, np.sin(angle) * scale
+    m = np.array([[ca * aniso, -sa + shear, 0], [sa, ca / aniso, 0], [0, 0, 1]])
+    m[2, :2] = rng.normal(0, 4e-4, 2)
+    t0 = np.array([[1, 0, -c], [0, 1, -c], [0, 0, 1]])
+    t1 = np.array([[1, 0, c + shift[0]], [0, 1, c + shift[1]], [0, 0, 1]])
+    return t1 @ m @ t0
+
+
+def _deformation(rng: np.random.Generator, size: int) -> np.ndarray:
+    amp = rng.uniform(0, 2.5) if rng.random() < 0.6 else 0.0
+    n = int(rng.integers(2, 6))
+    field = rng.standard_normal((n, n, 2)).astype(np.float32) * amp
+    return cv2.resize(field, (size, size), interpolation=cv2.INTER_CUBIC)
+
+
+def _paste_occluder(rng: np.random.Generator, img: np.ndarray, texture: np.ndarray) -> np.ndarray:
+    """Paste a textured random polygon; returns the boolean mask of covered pixels."""
+    size = img.shape[0]
+    centre = rng.uniform(0, size, 2)
+    n = int(rng.integers(3, 8))
+    radius = rng.uniform(8, size / 3)
+    ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+    pts = centre + np.stack([np.cos(ang), np.sin(ang)], 1) * radius * rng.uniform(0.5, 1.0, (n, 1))
+    mask = np.zeros_like(img, np.uint8)
+    cv2.fillPoly(mask, [pts.astype(np.int32)], 1)
+    y0, x0 = rng.integers(0, texture.shape[0] - size), rng.integers(0, texture.shape[1] - size)
+    patch = texture[y0:y0 + size, x0:x0 + size].astype(np.float32) * rng.uniform(0.5, 1.5)
+    img[mask > 0] = np.clip(patch, 0, 255)[mask > 0]
+    return mask > 0
+
+
+def _highlights(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Specular highlights: an additive map in [0, 1] fixed in image coordinates."""
+    spec = np.zeros((size, size), np.float32)
+    for _ in range(int(rng.integers(1, 5))):
+        c = rng.uniform(0, size, 2)
+        axes = (int(rng.integers(2, 12)), int(rng.integers(2, 8)))
+        cv2.ellipse(spec, (int(c[0]), int(c[1])), axes, float(rng.uniform(0, 180)), 0, 360, 1.0, -1)
+    return cv2.GaussianBlur(spec, (0, 0), rng.uniform(1, 3))
+
+
+def _photometric(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
+    img = img.astype(np.float32)
+    gamma = np.exp(rng.normal(0, 0.2))
+    img = 255.0 * (np.clip(img, 0, 255) / 255.0) ** gamma
+    img = img * rng.uniform(0.65, 1.4) + rng.uniform(-30, 30)
+    if rng.random() < 0.35:
+        img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.4, 1.5))
+    return np.clip(img, 0, 255)
+
+
+class SyntheticPairs(IterableDataset):
+    """Endless, seeded, resumable stream of :class:`PairBatch` (generated in worker processes).
+
+    Batch ``i`` depends only on ``(seed, i)``; iteration starts at ``start`` so a resumed run sees
+    the batches it has not seen yet.
+    """
+
+    def __init__(self, batch_pairs: int = 12, points: int = 128, size: int = 128, seed: int = 0,
+                 start: int = 0, kitti: list | None = None, kitti_share: float = 0.5) -> None:
+        super().__init__()
+        self.batch_pairs, self.points, self.size = batch_pairs, points, size
+        self.seed, self.start = seed, start
+        self.kitti, self.kitti_share = kitti or [], kitti_share
+        self._bases: list[np.ndarray] | None = None
+        self._aug = None
+
+    # -- one pair -------------------------------------------------------------------------------
+    def _synthetic(self, rng: np.random.Generator):
+        size = self.size
+        bases = self._bases
+        base = bases[int(rng.integers(len(bases)))]
+        scale = np.exp(rng.uniform(np.log(0.35), np.log(1.6)))
+        angle = rng.uniform(-np.pi, np.pi)
+        margin = size * scale * 1.6
+        h, w = base.shape
+        cx = rng.uniform(min(margin, w / 2), max(w - margin, w / 2))
+        cy = rng.uniform(min(margin, h / 2), max(h - margin, h / 2))
+        ca, sa = np.cos(angle) * scale, np.sin(angle) * scale
+        a = np.array([[ca, -sa, cx - (ca - sa) * size / 2], [sa, ca, cy - (sa + ca) * size / 2], [0, 0, 1]])
+        ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
+        grid = np.stack([xs, ys, np.ones_like(xs)], -1)
+        # frame t+1: I(p) = base(A p)
+        ap = grid @ a.T
+        frame_t1 = cv2.remap(base, ap[..., 0].astype(np.float32), ap[..., 1].astype(np.float32),
+                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101).astype(np.float32)
+        # frame t: J(q) = base(A B(q)), B = homography + smooth deformation
+        hmg = _homography(rng, size)
+        bq = grid @ hmg.T
+        bq = bq[..., :2] / bq[..., 2:]
+        bq = bq + _deformation(rng, size)
+        abq = np.concatenate([bq, np.ones_like(bq[..., :1])], -1) @ a.T
+        frame_t = cv2.remap(base, abq[..., 0].astype(np.float32), abq[..., 1].astype(np.float32),
+                            cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101).astype(np.float32)
+        occluded_t1 = np.zeros((size, size), bool)
+        covered_t = np.zeros((size, size), bool)
+        if rng.random() < 0.3:
+            occluded_t1 = _paste_occluder(rng, frame_t1, bases[int(rng.integers(len(bases)))])
+        if rng.random() < 0.15:
+            covered_t = _paste_occluder(rng, frame_t, bases[int(rng.integers(len(bases)))])
+        if rng.random() < 0.3:
+            spec = _highlights(rng, size) * rng.uniform(0.5, 1.0)
+            shift = rng.normal(0, 1.0, 2)
+            spec_t1 = cv2.warpAffine(spec, np.array([[1, 0, shift[0]], [0, 1, shift[1]]]), (size, size))
+            frame_t = frame_t + (255 - frame_t) * spec
+            frame_t1 = frame_t1 + (255 - frame_t1) * spec_t1
+        frame_t, frame_t1 = _photometric(rng, frame_t), _photometric(rng, frame_t1)
+        # query pixels whose full window fits frame t+1's feature map
+        lo, hi = HALF_RF + RADIUS, size - HALF_RF - RADIUS - 1
+        q = rng.integers(lo, hi + 1, (self.points, 2))
+        truth = bq[q[:, 1], q[:, 0]]
+        ti = np.clip(np.round(truth).astype(int), 0, size - 1)
+        # a point is occluded if the occluder covers its true position (dilated by 2 px)
+        occ = cv2.dilate(occluded_t1.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        visible = ~occ[ti[:, 1], ti[:, 0]] & ~covered_t[q[:, 1], q[:, 0]]
+        return frame_t, frame_t1, q, truth.astype(np.float32), visible
+
+    def _real(self, rng: np.random.Generator):
+        size = self.size
+        a, b, flow, valid = self.kitti[int(rng.integers(len(self.kitti)))]
+        h, w = a.shape
+        x0, y0 = int(rng.integers(0, w - size + 1)), int(rng.integers(0, h - size + 1))
+        crop = np.s_[y0:y0 + size, x0:x0 + size]
+        fl, va = flow[crop], valid[crop]
+        lo, hi = HALF_RF + RADIUS, size - HALF_RF - RADIUS - 1
+        cand = np.argwhere(va[lo:hi + 1, lo:hi + 1]) + lo
+        if len(cand) == 0:
+            cand = rng.integers(lo, hi + 1, (1, 2))
+        pick = cand[rng.integers(len(cand), size=self.points)]
+        q = pick[:, ::-1].copy()
+        truth = q + fl[q[:, 1], q[:, 0]]
+        visible = va[q[:, 1], q[:, 0]]
+        return (_photometric(rng, a[crop]), _photometric(rng, b[crop]), q, truth.astype(np.float32), visible)
+
+    def batch(self, index: int) -> PairBatch:
+        """The deterministic batch number ``index``."""
+        if self._bases is None:
+            self._bases = base_images(self.seed)
+        rng = np.random.default_rng([self.seed, index])
+        pairs = [self._real(rng) if self.kitti and rng.random() < self.kitti_share else self._synthetic(rng)
+                 for _ in range(self.batch_pairs)]
+        ft, ft1, q, truth, vis = (np.stack(x) for x in zip(*pairs))
+        ft, ft1 = ft.astype(np.float32), ft1.astype(np.float32)
+        frame_t = torch.from_numpy(ft)[:, None]
+        frame_t1 = torch.from_numpy(ft1)[:, None]
+        torch.manual_seed(int(rng.integers(2 ** 31)))
+        frame_t, frame_t1 = self._augment(frame_t), self._augment(frame_t1)
+        return PairBatch(frame_t, frame_t1, torch.from_numpy(q).long(), torch.from_numpy(truth),
+                         torch.from_numpy(vis))
+
+    def _augment(self, frames: torch.Tensor) -> torch.Tensor:
+        if self._aug is None:
+            import kornia.augmentation as K
+            self._aug = torch.nn.Sequential(
+                K.RandomMotionBlur(kernel_size=(3, 7), angle=180.0, direction=1.0, p=0.2),
+                K.RandomPlasmaShadow(shade_intensity=(-0.35, 0.0), p=0.2),
+                K.RandomPlasmaBrightness(roughness=(0.1, 0.5), intensity=(0.0, 0.3), p=0.1),
+                K.RandomGaussianNoise(std=0.025, p=0.5),
+            )
+            self._jpeg = K.RandomJPEG(jpeg_quality=(35.0, 95.0), p=0.25)
+        x = self._aug(frames / 255.0).clamp(0, 1)
+        x = self._jpeg(x.expand(-1, 3, -1, -1)).mean(1, keepdim=True)
+        return (x * 255.0).clamp(0, 255)
+
+    def __iter__(self):
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
+        index = self.start + wid
+        while True:
+            yield self.batch(index)
+            index += nw

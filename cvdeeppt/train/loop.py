@@ -1,0 +1,210 @@
+"""The three training stages of Deep-PT, seeded, bounded in time, checkpointed and resumable."""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from ..model import RADIUS, DeepPT, correlate, gather_windows, normalize, subpixel_peak
+from .data import HALF_RF, PairBatch, SyntheticPairs, kitti_pairs
+
+__all__ = ["TrainConfig", "train", "point_logits"]
+
+
+@dataclass
+class TrainConfig:
+    out: str = "runs/deeppt"          # checkpoints, log and the final weights go here
+    seed: int = 0                     # seeds the data stream and the initial weights
+    channels: int = 32                # hidden width of the feature tower
+    out_channels: int = 64            # length of the feature vector
+    batch_pairs: int = 12             # image pairs per step
+    points: int = 128                 # query points per pair
+    size: int = 128                   # side of each training crop, px
+    steps: tuple = (1600, 300, 300)   # steps of stage 1 (tower), 2 (score head), 3 (detector head)
+    minutes: tuple = (70.0, 8.0, 8.0)  # wall-clock bound of each stage; a stage stops at either limit
+    lr: tuple = (2e-3, 1e-3, 1e-3)    # peak learning rate per stage (Adam, cosine decay)
+    sigma: float = 1.0                # std (px) of the Gaussian target around the true position
+    workers: int = 1                  # data worker processes
+    threads: int = 0                  # torch threads for the training process (0: torch's default)
+    device: str = "cpu"               # "cpu", "cuda" or "auto"
+    kitti_root: str | None = None     # optional KITTI 2012/2015 training folder to mix in
+    kitti_share: float = 0.5          # share of pairs drawn from KITTI when kitti_root is given
+    checkpoint_minutes: float = 5.0   # how often to write the checkpoint
+    extra: dict = field(default_factory=dict)
+
+
+def point_logits(model: DeepPT, batch: PairBatch, device: torch.device, shuffle_windows: bool = False):
+    """Score maps of every query point of a batch.
+
+    Returns logits ``(N, 37, 37)``, the query feature vectors ``(N, C)``, the true offset from the
+    window centre ``(N, 2)`` and ``visible`` ``(N,)``. With ``shuffle_windows`` each window comes from
+    the next pair of the batch (a non-matching pair).
+    """
+    ft = model.tower(normalize(batch.frame_t.to(device)))
+    ft1 = model.tower(normalize(batch.frame_t1.to(device)))
+    b, k, _ = batch.query.shape
+    q = batch.query.to(device).reshape(-1, 2)
+    bidx = torch.arange(b, device=device).repeat_interleave(k)
+    fq = q - HALF_RF  # pixel -> feature-map coordinates
+    query = ft[bidx, :, fq[:, 1], fq[:, 0]]
+    wb = (bidx + 1) % b if shuffle_windows else bidx
+    windows, _ = gather_windows(ft1, wb, fq)
+    logits = correlate(query, windows)
+    offset = batch.truth.to(device).reshape(-1, 2) - q.float()
+    return logits, query, offset, batch.visible.to(device).reshape(-1)
+
+
+def _soft_target(offset: torch.Tensor, sigma: float) -> torch.Tensor:
+    grid = torch.arange(-RADIUS, RADIUS + 1, device=offset.device, dtype=torch.float32)
+    gx = torch.exp(-0.5 * ((grid[None] - offset[:, 0, None]) / sigma) ** 2)
+    gy = torch.exp(-0.5 * ((grid[None] - offset[:, 1, None]) / sigma) ** 2)
+    t = gy[:, :, None] * gx[:, None, :]
+    return t / t.sum((1, 2), keepdim=True)
+
+
+class _Log:
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __call__(self, **rec) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+
+def _resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def train(cfg: TrainConfig) -> str:
+    """Run (or resume) all three stages; returns the path of the final weights file."""
+    os.makedirs(cfg.out, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = _resolve_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    model = DeepPT(cfg.channels, cfg.out_channels).to(device)
+    ckpt_path = os.path.join(cfg.out, "checkpoint.pt")
+    log = _Log(os.path.join(cfg.out, "train.log"))
+    state = {"stage": 1, "step": 0, "seconds": [0.0, 0.0, 0.0]}
+    opt_state = None
+    if os.path.exists(ckpt_path):
+        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
+        model.load_state_dict(ck["model"], strict=True)
+        state, opt_state = ck["state"], ck["optimizer"]
+    kitti = kitti_pairs(cfg.kitti_root) if cfg.kitti_root else None
+
+    for stage in (1, 2, 3):
+        if state["stage"] > stage:
+            continue
+        params = {1: model.tower.parameters(), 2: model.score.parameters(), 3: model.detector.parameters()}[stage]
+        opt = torch.optim.Adam(params, lr=cfg.lr[stage - 1])
+        if opt_state is not None and state["stage"] == stage:
+            opt.load_state_dict(opt_state)
+        opt_state = None
+        data = SyntheticPairs(cfg.batch_pairs, cfg.points, cfg.size, seed=cfg.seed * 1000 + stage,
+                              start=state["step"], kitti=kitti, kitti_share=cfg.kitti_share)
+        loader = DataLoader(data, batch_size=None, num_workers=cfg.workers,
+                            persistent_workers=False, prefetch_factor=4 if cfg.workers else None)
+        total, budget = cfg.steps[stage - 1], cfg.minutes[stage - 1] * 60
+        start_time = time.time() - state["seconds"][stage - 1]
+        last_ckpt = time.time()
+        bar = tqdm(total=total, initial=state["step"], desc=f"stage {stage}", dynamic_ncols=True)
+        model.train(stage == 1)
+        stats: dict[str, float] = {}
+        for batch in loader:
+            step = state["step"]
+            elapsed = time.time() - start_time
+            if step >= total or elapsed >= budget:
+                break
+            frac = max(step / total, elapsed / budget)
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr[stage - 1] * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
+            loss, stats = _stage_step(stage, model, batch, device, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            state["step"] = step + 1
+            state["seconds"][stage - 1] = time.time() - start_time
+            bar.update(1)
+            bar.set_postfix({k: f"{v:.3f}" for k, v in stats.items()})
+            if step % 20 == 0:
+                log(stage=stage, step=step, seconds=round(state["seconds"][stage - 1], 1),
+                    lr=opt.param_groups[0]["lr"], **{k: round(v, 4) for k, v in stats.items()})
+            if time.time() - last_ckpt > cfg.checkpoint_minutes * 60:
+                _save_checkpoint(ckpt_path, model, opt, state)
+                last_ckpt = time.time()
+        bar.close()
+        log(stage=stage, done=True, steps=state["step"], seconds=round(state["seconds"][stage - 1], 1),
+            **{k: round(v, 4) for k, v in stats.items()})
+        state["stage"], state["step"] = stage + 1, 0
+        _save_checkpoint(ckpt_path, model, opt, state)
+
+    weights = os.path.join(cfg.out, "deeppt.pt")
+    model.eval()
+    torch.save({"config": model.config, "state_dict": {k: v.cpu() for k, v in model.state_dict().items()}},
+               weights)
+    with open(weights, "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()
+    with open(os.path.join(cfg.out, "summary.json"), "w") as f:
+        json.dump({"config": asdict(cfg), "seconds": state["seconds"], "sha256": digest}, f, indent=1)
+    return weights
+
+
+def _save_checkpoint(path: str, model, opt, state) -> None:
+    tmp = path + ".tmp"
+    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "state": state}, tmp)
+    os.replace(tmp, path)
+
+
+def _stage_step(stage: int, model: DeepPT, batch: PairBatch, device, cfg: TrainConfig):
+    if stage == 1:
+        logits, _, offset, visible = point_logits(model, batch, device)
+        keep = visible & (offset.abs().max(1).values <= RADIUS - 0.5)
+        logits, offset = logits[keep], offset[keep]
+        target = _soft_target(offset, cfg.sigma)
+        loss = -(target * F.log_softmax(logits.flatten(1), 1).view_as(target)).sum((1, 2)).mean()
+        with torch.no_grad():
+            est, _ = subpixel_peak(logits)
+            err = (est - offset).norm(dim=1)
+        return loss, {"loss": loss.item(), "acc1": (err <= 1).float().mean().item(),
+                      "median": err.median().item()}
+
+    with torch.no_grad():
+        model.tower.eval()
+        shuffle = stage == 2
+        logits, query, offset, visible = point_logits(model, batch, device)
+        est, _ = subpixel_peak(logits)
+        err = (est - offset).norm(dim=1)
+        in_window = offset.abs().max(1).values <= RADIUS
+        if stage == 2:
+            # a third of the points are matched against another pair's window: true non-matches
+            mis_logits, _, _, _ = point_logits(model, batch, device, shuffle_windows=shuffle)
+            n = logits.shape[0]
+            swap = torch.rand(n, device=device) < 1 / 3
+            logits = torch.where(swap[:, None, None], mis_logits, logits)
+            label = (visible & in_window & (err <= 2.0) & ~swap).float()
+        else:
+            label = (visible & in_window & (err <= 1.0)).float()
+    if stage == 2:
+        prob = torch.softmax(logits.flatten(1), 1).view_as(logits)
+        out = model.score(prob, logits.flatten(1).max(1).values)
+    else:
+        out = model.detector(query)
+    pos = label.mean().clamp(0.05, 0.95)
+    weight = torch.where(label > 0, 0.5 / pos, 0.5 / (1 - pos))
+    loss = F.binary_cross_entropy_with_logits(out, label, weight=weight)
+    with torch.no_grad():
+        pred = out > 0
+        bal = 0.5 * ((pred & (label > 0)).float().sum() / label.sum().clamp(min=1)
+                     + (~pred & (label == 0)).float().sum() / (label == 0).float().sum().clamp(min=1))
+    return loss, {"loss": loss.item(), "bal_acc": bal.item(), "pos": label.mean().item()}

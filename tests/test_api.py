@@ -1,0 +1,162 @@
+"""The cv2 contract: layouts, dtypes, empty input, flags, errors, buffers, detector parity."""
+import cv2
+import numpy as np
+import pytest
+
+import cvdeeppt
+from cvdeeppt import InputError, calcOpticalFlowDeep, goodFeaturesToTrackDeep
+from tests.conftest import textured_image
+
+LK = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03))
+
+
+@pytest.fixture(scope="module")
+def pair():
+    img = textured_image(120, 160, seed=1)
+    nxt = cv2.warpAffine(img, np.float32([[1, 0, 2.5], [0, 1, -1.5]]), (160, 120), borderMode=cv2.BORDER_REFLECT)
+    return img, nxt
+
+
+@pytest.mark.parametrize("shape", [(7, 2), (7, 1, 2), (1, 7, 2)])
+def test_layouts_match_cv2(pair, shape):
+    prev, nxt = pair
+    pts = np.random.default_rng(0).uniform(30, 90, shape).astype(np.float32)
+    ref = cv2.calcOpticalFlowPyrLK(prev, nxt, pts, None, **LK)
+    out = calcOpticalFlowDeep(prev, nxt, pts, None, **LK)
+    for r, o in zip(ref, out):
+        assert o.shape == r.shape and o.dtype == r.dtype
+
+
+def test_positional_order_and_bgr(pair):
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50]])
+    a = calcOpticalFlowDeep(prev, nxt, pts, None, None, None, (21, 21), 3)
+    b = calcOpticalFlowDeep(cv2.cvtColor(prev, cv2.COLOR_GRAY2BGR), cv2.cvtColor(nxt, cv2.COLOR_GRAY2BGR), pts)
+    np.testing.assert_allclose(a[0], b[0], atol=1e-4)
+
+
+def test_empty_input_returns_what_cv2_returns(pair):
+    prev, nxt = pair
+    empty = np.zeros((0, 1, 2), np.float32)
+    assert cv2.calcOpticalFlowPyrLK(prev, nxt, empty, None) == (None, None, None)
+    assert calcOpticalFlowDeep(prev, nxt, empty, None) == (None, None, None)
+
+
+def test_status_and_err_ranges(pair):
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [np.nan, 3], [1e9, 4], [-40, 10], [159.4, 119.4]])
+    before = pts.copy()
+    nxt_pts, status, err = calcOpticalFlowDeep(prev, nxt, pts, None)
+    np.testing.assert_array_equal(pts, before)  # input untouched
+    assert status[2:5].ravel().tolist() == [0, 0, 0]
+    np.testing.assert_array_equal(nxt_pts[2:5], pts[2:5])  # bad points come back as given
+    assert ((err >= 0) & (err <= 1)).all()
+    inside = (nxt_pts[:, 0] >= 0) & (nxt_pts[:, 0] <= 159) & (nxt_pts[:, 1] >= 0) & (nxt_pts[:, 1] <= 119)
+    assert not (status.ravel().astype(bool) & ~inside).any()
+
+
+def test_use_initial_flow(pair):
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50]])
+    with pytest.raises(InputError, match="nextPts"):
+        calcOpticalFlowDeep(prev, nxt, pts, None, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    with pytest.raises(InputError, match="nextPts: expected 2 points"):
+        calcOpticalFlowDeep(prev, nxt, pts, pts[:1].copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    guess = pts + np.float32([2.5, -1.5])
+    out, st, _ = calcOpticalFlowDeep(prev, nxt, pts, guess.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    np.testing.assert_allclose(out, guess, atol=0.5)
+
+
+def test_output_buffers_are_written_like_cv2(pair):
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50]]).reshape(-1, 1, 2)
+    buf_pts, buf_st, buf_err = np.zeros_like(pts), np.zeros((2, 1), np.uint8), np.zeros((2, 1), np.float32)
+    out = calcOpticalFlowDeep(prev, nxt, pts, buf_pts, buf_st, buf_err)
+    assert out[0] is buf_pts and out[1] is buf_st and out[2] is buf_err
+
+
+def test_min_eigenvalue_flag_returns_klt_measure(pair):
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50]])
+    _, _, err = calcOpticalFlowDeep(prev, nxt, pts, None, flags=cv2.OPTFLOW_LK_GET_MIN_EIGENVALS)
+    _, _, ref = cv2.calcOpticalFlowPyrLK(prev, nxt, pts, None, flags=cv2.OPTFLOW_LK_GET_MIN_EIGENVALS)
+    assert err.shape == (2, 1) and (err > 0).all()
+    np.testing.assert_allclose(err, ref, rtol=0.5)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(prevPts=np.zeros((3, 2), np.float64)), "prevPts: expected dtype float32"),
+    (dict(prevPts=np.zeros((3, 2), np.int32)), "prevPts: expected dtype float32"),
+    (dict(prevPts=np.zeros((3, 3), np.float32)), r"prevPts: expected shape \(N, 2\)"),
+    (dict(prevPts=np.zeros((2, 3, 2), np.float32)), r"prevPts: expected shape"),
+    (dict(prevPts=[[1.0, 2.0]]), "prevPts: expected a float32 array"),
+    (dict(prevImg=np.zeros((120, 160), np.float32)), "prevImg: expected dtype uint8"),
+    (dict(prevImg=np.zeros((120, 160), np.uint16)), "prevImg: expected dtype uint8"),
+    (dict(prevImg=np.zeros((120, 160, 4), np.uint8)), r"prevImg: expected shape \(H, W\)"),
+    (dict(prevImg=np.zeros((0, 0), np.uint8)), "prevImg: expected a non-empty image"),
+    (dict(nextImg=np.zeros((100, 160), np.uint8)), "nextImg: expected the shape of prevImg"),
+    (dict(nextImg=np.zeros((120, 160, 3), np.uint8)), "nextImg: expected the shape of prevImg"),
+    (dict(maxLevel=-1), r"maxLevel: expected an int in \[0"),
+    (dict(maxLevel=1.5), "maxLevel: expected an int"),
+    (dict(winSize=(2, 2)), "winSize: expected both sides >= 3"),
+    (dict(winSize=5), "winSize: expected a pair of ints"),
+    (dict(criteria=3), "criteria: expected a tuple"),
+])
+def test_bad_input_names_the_argument(pair, kwargs, match):
+    prev, nxt = pair
+    args = dict(prevImg=prev, nextImg=nxt, prevPts=np.float32([[50, 50]]))
+    args.update(kwargs)
+    with pytest.raises(InputError, match=match):
+        calcOpticalFlowDeep(**args)
+    assert issubclass(InputError, ValueError) and issubclass(InputError, TypeError)
+
+
+def test_huge_max_level_is_reduced_like_cv2(pair):
+    prev, nxt = pair
+    pts = np.float32([[60, 60]])
+    out, st, _ = calcOpticalFlowDeep(prev, nxt, pts, None, maxLevel=16)
+    np.testing.assert_allclose(out, pts + np.float32([2.5, -1.5]), atol=0.5)
+
+
+# -- goodFeaturesToTrackDeep ---------------------------------------------------------------------
+
+def test_features_layout_order_and_min_distance():
+    img = textured_image(120, 160, seed=2)
+    ref = cv2.goodFeaturesToTrack(img, 50, 0.01, 7)
+    out = goodFeaturesToTrackDeep(img, 50, 0.01, 7)
+    assert out.dtype == ref.dtype == np.float32 and out.ndim == 3 and out.shape[1:] == (1, 2)
+    assert 0 < len(out) <= 50
+    pts = out.reshape(-1, 2)
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2) + np.eye(len(pts)) * 1e9
+    assert d.min() >= 7
+    prob = cvdeeppt.api.get_tracker().trackability(img)
+    strength = prob[pts[:, 1].astype(int), pts[:, 0].astype(int)]
+    assert (np.diff(strength) <= 1e-7).all()  # strongest first
+
+
+def test_features_mask_limit_and_blank_image():
+    img = textured_image(120, 160, seed=3)
+    mask = np.zeros_like(img)
+    mask[20:60, 30:90] = 255
+    out = goodFeaturesToTrackDeep(img, 0, 0.01, 3, mask=mask).reshape(-1, 2)
+    assert ((out[:, 0] >= 30) & (out[:, 0] < 90) & (out[:, 1] >= 20) & (out[:, 1] < 60)).all()
+    unlimited = goodFeaturesToTrackDeep(img, 0, 0.01, 3)
+    assert len(goodFeaturesToTrackDeep(img, 5, 0.01, 3)) == 5 < len(unlimited)
+    blank = np.zeros((60, 80), np.uint8)
+    assert cv2.goodFeaturesToTrack(blank, 10, 0.01, 5) is None
+    assert goodFeaturesToTrackDeep(blank, 10, 0.5, 5) is None
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(qualityLevel=0.0), r"qualityLevel: expected a float in \(0, 1\]"),
+    (dict(qualityLevel=-1), "qualityLevel"),
+    (dict(mask=np.ones((10, 10), np.uint8)), "mask: expected uint8 of shape"),
+    (dict(mask=np.ones((120, 160), bool)), "mask: expected uint8"),
+    (dict(image=np.zeros((120, 160), np.float32)), "image: expected dtype uint8"),
+    (dict(maxCorners=2.5), "maxCorners: expected an int"),
+])
+def test_features_bad_input(kwargs, match):
+    args = dict(image=textured_image(120, 160), maxCorners=10, qualityLevel=0.01, minDistance=3)
+    args.update(kwargs)
+    with pytest.raises(InputError, match=match):
+        goodFeaturesToTrackDeep(**args)

@@ -1,0 +1,91 @@
+"""The network: shapes, batch-norm folding, and that dense inference equals the training patches."""
+import numpy as np
+import torch
+
+from cvdeeppt.model import (RADIUS, WINDOW, DeepPT, centre_on_peak, correlate, gather_windows, normalize,
+                            subpixel_peak)
+from cvdeeppt.tracker import DeepTracker
+from tests.conftest import textured_image
+
+
+def _model():
+    torch.manual_seed(0)
+    m = DeepPT()
+    # non-trivial batch-norm statistics, as after training
+    for mod in m.modules():
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.2, 0.2)
+            mod.running_var.uniform_(0.5, 2.0)
+            mod.weight.data.uniform_(0.5, 1.5)
+    return m.eval()
+
+
+def test_tower_receptive_field_and_shape():
+    m = _model()
+    out = m.tower(torch.zeros(2, 1, 55, 55))
+    assert out.shape == (2, 64, WINDOW, WINDOW)
+    assert m.tower(torch.zeros(1, 1, 19, 19)).shape == (1, 64, 1, 1)
+
+
+def test_fused_tower_equals_batchnorm_tower():
+    m = _model()
+    x = torch.randn(2, 1, 40, 50)
+    with torch.no_grad():
+        assert torch.allclose(m.tower(x), m.tower.fused()(x), atol=1e-4)
+
+
+def test_dense_features_equal_patch_features_on_interior_points():
+    """Train as you infer: the tracker's dense map at a pixel is the tower applied to its 19x19 patch."""
+    m = _model()
+    img = textured_image(80, 96)
+    tracker = DeepTracker(m)
+    dense = tracker.features(tracker.pyramid(img), 0)
+    for x, y in [(20, 30), (50, 40), (75, 60)]:
+        patch = torch.from_numpy(img[y - 9:y + 10, x - 9:x + 10]).float()[None, None]
+        with torch.no_grad():
+            vec = m.tower(normalize(patch))[0, :, 0, 0]
+        assert torch.allclose(dense[:, y, x], vec, atol=1e-3)
+
+
+def test_gather_windows_and_correlate():
+    fmap = torch.randn(2, 8, 30, 40)
+    centre = torch.tensor([[20, 15], [0, 0]])
+    win, inside = gather_windows(fmap, torch.tensor([1, 0]), centre)
+    assert win.shape == (2, 8, WINDOW, WINDOW)
+    assert torch.equal(win[0, :, RADIUS, RADIUS], fmap[1, :, 15, 20])
+    assert torch.equal(win[0, :, RADIUS + 2, RADIUS - 3], fmap[1, :, 17, 17])
+    assert inside[1].sum() == 19 * 19 and not inside[1, 0, 0] and win[1, :, 0, 0].abs().sum() == 0
+    query = torch.randn(1, 8)
+    logits = correlate(query, win[:1])
+    assert logits.shape == (1, WINDOW, WINDOW)
+    assert torch.allclose(logits[0, 5, 7], query[0] @ fmap[1, :, 15 - RADIUS + 5, 20 - RADIUS + 7], atol=1e-5)
+
+
+def test_subpixel_peak_recovers_a_quadratic_maximum():
+    grid = torch.arange(WINDOW, dtype=torch.float32)
+    true = [(24.3, 10.8), (18.0, 18.0), (3.45, 30.6)]
+    maps = torch.stack([-(grid[None] - x) ** 2 - (grid[:, None] - y) ** 2 for x, y in true])
+    offset, peak = subpixel_peak(maps)
+    expect = torch.tensor(true) - RADIUS
+    assert torch.allclose(offset, expect, atol=1e-4)
+    assert peak.tolist() == [[24, 11], [18, 18], [3, 31]]
+
+
+def test_centre_on_peak_moves_the_argmax_to_the_centre():
+    prob = torch.zeros(2, WINDOW, WINDOW)
+    prob[0, 3, 30] = 1.0
+    prob[0, 4, 30] = 0.5
+    prob[1, 18, 18] = 1.0
+    c = centre_on_peak(prob)
+    assert c[0, RADIUS, RADIUS] == 1.0 and c[0, RADIUS + 1, RADIUS] == 0.5 and c[0].sum() == 1.5
+    assert torch.equal(c[1], prob[1])
+
+
+def test_heads_shapes():
+    m = _model()
+    prob = torch.softmax(torch.randn(5, WINDOW * WINDOW), 1).view(5, WINDOW, WINDOW)
+    assert m.score(prob, torch.randn(5)).shape == (5,)
+    assert m.detector(torch.randn(7, 64)).shape == (7,)
+    assert m.detector.dense(torch.randn(2, 64, 6, 9)).shape == (2, 6, 9)
+    np.testing.assert_allclose(m.detector.dense(torch.ones(1, 64, 2, 2)).detach().numpy(),
+                               m.detector(torch.ones(1, 64)).detach().numpy()[0], rtol=1e-5)
