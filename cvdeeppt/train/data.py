@@ -209,8 +209,10 @@ class SyntheticPairs(IterableDataset):
     """
 
     def __init__(self, batch_pairs: int = 12, points: int = 128, size: int = 128, seed: int = 0,
-                 start: int = 0, kitti: list | None = None, kitti_share: float = 0.5) -> None:
+                 start: int = 0, kitti: list | None = None, kitti_share: float = 0.5,
+                 clean: bool = False) -> None:
         super().__init__()
+        self.clean = clean  # geometry only: no occluders, highlights or photometric change (for tests)
         self.batch_pairs, self.points, self.size = batch_pairs, points, size
         self.seed, self.start = seed, start
         self.kitti, self.kitti_share = kitti or [], kitti_share
@@ -246,6 +248,8 @@ class SyntheticPairs(IterableDataset):
                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101).astype(np.float32)
         occluded_t1 = np.zeros((size, size), bool)
         covered_t = np.zeros((size, size), bool)
+        if self.clean:
+            return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t)
         if rng.random() < 0.3:
             occluded_t1 = _paste_occluder(rng, frame_t1, bases[int(rng.integers(len(bases)))])
         if rng.random() < 0.15:
@@ -257,7 +261,11 @@ class SyntheticPairs(IterableDataset):
             frame_t = frame_t + (255 - frame_t) * spec
             frame_t1 = frame_t1 + (255 - frame_t1) * spec_t1
         frame_t, frame_t1 = _photometric(rng, frame_t), _photometric(rng, frame_t1)
-        # query pixels whose full window fits frame t+1's feature map
+        return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t)
+
+    def _queries(self, rng, bq, occluded_t1, covered_t):
+        """Query pixels whose whole window fits frame t+1's feature map, their truth and visibility."""
+        size = self.size
         lo, hi = HALF_RF + RADIUS, size - HALF_RF - RADIUS - 1
         q = rng.integers(lo, hi + 1, (self.points, 2))
         truth = bq[q[:, 1], q[:, 0]]
@@ -265,7 +273,7 @@ class SyntheticPairs(IterableDataset):
         # a point is occluded if the occluder covers its true position (dilated by 2 px)
         occ = cv2.dilate(occluded_t1.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         visible = ~occ[ti[:, 1], ti[:, 0]] & ~covered_t[q[:, 1], q[:, 0]]
-        return frame_t, frame_t1, q, truth.astype(np.float32), visible
+        return q, truth.astype(np.float32), visible
 
     def _real(self, rng: np.random.Generator):
         size = self.size
@@ -295,8 +303,9 @@ class SyntheticPairs(IterableDataset):
         ft, ft1 = ft.astype(np.float32), ft1.astype(np.float32)
         frame_t = torch.from_numpy(ft)[:, None]
         frame_t1 = torch.from_numpy(ft1)[:, None]
-        torch.manual_seed(int(rng.integers(2 ** 31)))
-        frame_t, frame_t1 = self._augment(frame_t), self._augment(frame_t1)
+        if not self.clean:
+            torch.manual_seed(int(rng.integers(2 ** 31)))
+            frame_t, frame_t1 = self._augment(frame_t), self._augment(frame_t1)
         return PairBatch(frame_t, frame_t1, torch.from_numpy(q).long(), torch.from_numpy(truth),
                          torch.from_numpy(vis))
 

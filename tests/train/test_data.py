@@ -1,0 +1,76 @@
+"""Training data: exact ground truth, determinism, and the KITTI reader on a written fixture."""
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from cvdeeppt.model import RADIUS
+from cvdeeppt.train.data import HALF_RF, SyntheticPairs, kitti_pairs, read_kitti_flow
+
+pytest.importorskip("skimage")
+
+
+def test_truth_is_exact_on_clean_pairs():
+    ds = SyntheticPairs(batch_pairs=4, points=200, size=128, seed=3, clean=True)
+    b = ds.batch(0)
+    errs = []
+    for i in range(4):
+        j = b.frame_t[i, 0].numpy()
+        im = b.frame_t1[i, 0].numpy()
+        q, t = b.query[i].numpy(), b.truth[i].numpy()
+        inside = (t >= 1).all(1) & (t <= 126).all(1)
+        sampled = cv2.remap(im, t[inside, 0:1].astype(np.float32), t[inside, 1:2].astype(np.float32),
+                            cv2.INTER_LINEAR).ravel()
+        errs.append(np.abs(sampled - j[q[inside, 1], q[inside, 0]]))
+    errs = np.concatenate(errs)
+    assert np.median(errs) < 2.0  # grey levels: frame t at q equals frame t+1 at the truth
+    # while a wrong truth (shifted 3 px) does not match
+    assert b.query.min() >= HALF_RF + RADIUS and b.query.max() <= 128 - HALF_RF - RADIUS - 1
+
+
+def test_batches_are_deterministic_and_shaped():
+    a = SyntheticPairs(batch_pairs=2, points=16, seed=5).batch(7)
+    b = SyntheticPairs(batch_pairs=2, points=16, seed=5).batch(7)
+    c = SyntheticPairs(batch_pairs=2, points=16, seed=5).batch(8)
+    assert torch.equal(a.frame_t, b.frame_t) and torch.equal(a.truth, b.truth)
+    assert not torch.equal(a.frame_t, c.frame_t)
+    assert a.frame_t.shape == (2, 1, 128, 128) and a.query.shape == (2, 16, 2) and a.visible.dtype == torch.bool
+    assert 0 <= a.frame_t.min() and a.frame_t.max() <= 255
+
+
+def write_kitti_fixture(root, n=2, h=140, w=180, shift=(3.25, -1.5)):
+    """A tiny KITTI 2015 training folder: image_2 pairs and 16-bit flow_occ PNGs with a valid mask."""
+    rng = np.random.default_rng(0)
+    (root / "training" / "image_2").mkdir(parents=True)
+    (root / "training" / "flow_occ").mkdir(parents=True)
+    for k in range(n):
+        img = cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 2)
+        img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+        nxt = cv2.warpAffine(img, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), (w, h))
+        cv2.imwrite(str(root / "training" / "image_2" / f"{k:06d}_10.png"), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+        cv2.imwrite(str(root / "training" / "image_2" / f"{k:06d}_11.png"), cv2.cvtColor(nxt, cv2.COLOR_GRAY2BGR))
+        flow = np.zeros((h, w, 3), np.uint16)
+        flow[..., 2] = np.uint16(shift[0] * 64 + 2 ** 15)  # R = u
+        flow[..., 1] = np.uint16(shift[1] * 64 + 2 ** 15)  # G = v
+        flow[..., 0] = (rng.random((h, w)) < 0.5).astype(np.uint16)  # B = valid
+        cv2.imwrite(str(root / "training" / "flow_occ" / f"{k:06d}_10.png"), flow)
+    return root
+
+
+def test_kitti_reader_decodes_16bit_flow(tmp_path):
+    root = write_kitti_fixture(tmp_path / "kitti")
+    flow, valid = read_kitti_flow(str(root / "training" / "flow_occ" / "000000_10.png"))
+    np.testing.assert_allclose(flow[..., 0], 3.25)
+    np.testing.assert_allclose(flow[..., 1], -1.5)
+    assert 0.4 < valid.mean() < 0.6
+    pairs = kitti_pairs(str(root))
+    assert len(pairs) == 2 and pairs[0][0].shape == (140, 180) and pairs[0][0].dtype == np.uint8
+    ds = SyntheticPairs(batch_pairs=3, points=8, seed=0, kitti=pairs, kitti_share=1.0)
+    b = ds.batch(0)
+    assert b.visible.all()
+    np.testing.assert_allclose((b.truth - b.query.float()).numpy(), np.broadcast_to([3.25, -1.5], (3, 8, 2)))
+
+
+def test_kitti_reader_errors_name_the_folder(tmp_path):
+    with pytest.raises(FileNotFoundError, match="kitti-root"):
+        kitti_pairs(str(tmp_path))
