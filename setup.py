@@ -34,7 +34,7 @@ setup(
     install_requires=["numpy>=1.22", "torch>=2.0,<3", "kornia>=0.7"] + _opencv_requirement(),
     extras_require={
         "train": ["scikit-image>=0.20", "tqdm>=4.60"],
-        "compare": ["tqdm>=4.60", "matplotlib>=3.5", "scikit-image>=0.20"],
+        "compare": ["tqdm>=4.60", "matplotlib>=3.5"],
         "test": ["pytest>=7", "hypothesis>=6", "scikit-image>=0.20", "tqdm>=4.60", "matplotlib>=3.5",
                  "build", "wheel"],
     },

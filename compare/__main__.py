@@ -1,0 +1,182 @@
+"""``python -m compare``: benchmark Deep-PT against KLT, forward-backward KLT and DIS.
+
+With no dataset it runs on an embedded default (KITTI-format and MIS-format sets generated on the
+fly, written to a temporary folder and read back through the same readers). Writes ``results.json``,
+``run.json``, ``report.md`` and PNG plots into ``--out`` and prints the tables.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import platform
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import List, Optional
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .benchmark import evaluate, load_methods
+from .datasets import DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, write_default
+from .methods import METHOD_NAMES
+from .report import markdown_tables, write_outputs
+
+__all__ = ["main", "build_parser", "DEFAULT_POINTS", "DEFAULT_POINTS_EMBEDDED"]
+
+#: Points per pair (cap) on real data, and on the embedded default.
+DEFAULT_POINTS = 1000
+DEFAULT_POINTS_EMBEDDED = 500
+
+_log = logging.getLogger("compare")
+
+
+class _TqdmHandler(logging.Handler):
+    """Log lines through tqdm.write so they do not break the progress bar."""
+
+    def emit(self, record):
+        try:
+            tqdm.write(self.format(record), file=sys.stderr)
+        except Exception:  # logging must never end the run
+            self.handleError(record)
+
+
+def _methods_arg(text: str) -> List[str]:
+    names = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in names if m not in METHOD_NAMES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown method(s) {bad or text!r}; choose from {','.join(METHOD_NAMES)}")
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line parser (names kept stable: users and scripts call them)."""
+    p = argparse.ArgumentParser(
+        prog="python -m compare",
+        description="Benchmark Deep-PT (cvdeeppt) against KLT, forward-backward KLT and DIS. With no dataset, "
+                    "runs on an embedded default generated on the fly.")
+    g = p.add_argument_group("datasets (each may be given several times)")
+    g.add_argument("--kitti", metavar="ROOT", action="append", default=[],
+                   help="KITTI Flow 2015/2012 root (or its training/ folder)")
+    g.add_argument("--kitti-gt", choices=("occ", "noc"), default="occ",
+                   help="KITTI ground truth: flow_occ (default) or flow_noc")
+    g.add_argument("--mis", metavar="ROOT", action="append", default=[],
+                   help="MIS sequences: folders with frames/ (or a video) and homographies.txt and/or tracks.csv")
+    g.add_argument("--sintel", metavar="ROOT", action="append", default=[], help="MPI-Sintel root (clean and final)")
+    g.add_argument("--chairs", metavar="ROOT", action="append", default=[],
+                   help="FlyingChairs folder (searched recursively)")
+    g.add_argument("--hpatches", metavar="ROOT", action="append", default=[],
+                   help="HPatches sequence folder or a folder of sequences")
+    p.add_argument("--methods", type=_methods_arg, default=list(METHOD_NAMES),
+                   help=f"comma-separated, from {','.join(METHOD_NAMES)} (default: all)")
+    p.add_argument("--max-motion", type=float, default=18.0, metavar="PX",
+                   help="bound of the small-motion subset (default 18 px, the paper's training range)")
+    p.add_argument("--points", type=int, default=None, metavar="N",
+                   help=f"at most N points per pair (default {DEFAULT_POINTS}; {DEFAULT_POINTS_EMBEDDED} "
+                        f"on the embedded default)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the point offsets and subsets (default 0)")
+    p.add_argument("--out", default="compare_results", metavar="DIR", help="output folder (default compare_results/)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _unique(name: str, taken: set) -> str:
+    out, k = name, 2
+    while out in taken:
+        out, k = f"{name}_{k}", k + 1
+    taken.add(out)
+    return out
+
+
+def _read_all(args) -> list:
+    datasets, taken = [], set()
+    readers = [("kitti", lambda r: [read_kitti(r, args.kitti_gt)]), ("sintel", read_sintel),
+               ("chairs", lambda r: [read_chairs(r)]), ("hpatches", lambda r: [read_hpatches(r)]),
+               ("mis", lambda r: [read_mis(r)])]
+    for key, reader in readers:
+        for root in getattr(args, key):
+            try:
+                found = reader(root)
+            except DatasetError as e:
+                _log.warning("--%s: %s; skipped, the run goes on with the rest", key, e)
+                continue
+            except OSError as e:
+                _log.warning("--%s %s: %s; skipped, the run goes on with the rest", key, root, e)
+                continue
+            for ds in found:
+                ds.name = _unique(ds.name, taken)
+                datasets.append(ds)
+    return datasets
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run the benchmark; returns the exit status (0 ok, 1 nothing could run, 2 bad arguments)."""
+    args = build_parser().parse_args(argv)
+    handler = _TqdmHandler()
+    handler.setFormatter(logging.Formatter("compare: %(levelname)s: %(message)s"))
+    _log.addHandler(handler)
+    _log.setLevel(logging.INFO)
+    _log.propagate = False
+    try:
+        return _run(args, argv)
+    finally:
+        _log.removeHandler(handler)
+        _log.propagate = True
+
+
+def _run(args, argv) -> int:
+    t0 = time.perf_counter()
+    given = any(getattr(args, k) for k in ("kitti", "mis", "sintel", "chairs", "hpatches"))
+    if args.points is not None and args.points <= 0:
+        _log.error("--points must be positive, got %d", args.points)
+        return 2
+    if args.seed < 0:
+        _log.error("--seed must be 0 or more, got %d", args.seed)
+        return 2
+    points = args.points or (DEFAULT_POINTS if given else DEFAULT_POINTS_EMBEDDED)
+    methods, unavailable = load_methods(args.methods)
+    if not methods:
+        _log.error("no method can run (%s)", "; ".join(unavailable.values()))
+        return 1
+    with tempfile.TemporaryDirectory(prefix="compare_default_") as tmp:
+        if given:
+            datasets = _read_all(args)
+            if not datasets:
+                _log.error("none of the given datasets could be read; nothing to do")
+                return 1
+        else:
+            kroot, mroot = write_default(tmp, seed=args.seed)
+            datasets = [read_kitti(kroot, args.kitti_gt, name="default_kitti"), read_mis(mroot, name="default_mis")]
+        results, failed = evaluate(datasets, methods, points, seed=args.seed, max_motion=args.max_motion,
+                                   progress=not args.no_progress)
+    argv_list = sys.argv[1:] if argv is None else list(argv)
+    run_info = {
+        "command": "python -m compare " + " ".join(shlex.quote(a) for a in argv_list),
+        "embedded_default": not given,
+        "methods": [m for m in methods if m not in failed],
+        "unavailable": unavailable,
+        "failed": failed,
+        "points": points, "seed": args.seed, "max_motion": args.max_motion, "kitti_gt": args.kitti_gt,
+        "datasets": [{"name": d.name, "root": "(generated)" if not given else str(d.root), "items": len(d.items)}
+                     for d in datasets],
+        "seconds_total": round(time.perf_counter() - t0, 2),
+        "versions": {"python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__},
+    }
+    if "deep" in methods:
+        try:
+            import cvdeeppt
+            import torch
+            run_info["versions"].update(cvdeeppt=getattr(cvdeeppt, "__version__", "?"), torch=torch.__version__)
+        except Exception:  # versions are informative only
+            pass
+    files = write_outputs(results, run_info, args.out)
+    print(markdown_tables(results), end="")
+    print(f"\nwritten to {Path(args.out)}/: " + ", ".join(sorted(p.name for p in files.values())))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""The trackers under comparison, each behind one signature.
+
+Every method is ``method(prev, next, pts) -> (next_pts, status, seconds)``:
+
+- ``prev``, ``next``: ``(H, W)`` gray or ``(H, W, 3)`` BGR uint8 images of the same size;
+- ``pts``: ``(N, 1, 2)`` float32 ``(x, y)`` pixels in ``prev``, ``(0, 0)`` the centre of the
+  top-left pixel;
+- ``next_pts``: ``(N, 2)`` float32 positions in ``next``; ``status``: ``(N,)`` bool, True where the
+  method says it tracked the point; ``seconds``: wall time of the tracking call alone
+  (``time.perf_counter``; gray conversion is done before the clock starts).
+
+Methods
+-------
+deep
+    ``cvdeeppt.calcOpticalFlowDeep`` with the same ``winSize``/``maxLevel``/``criteria`` as ``klt``.
+    Imported lazily: when it cannot be imported, :func:`get_method` raises :class:`MethodUnavailable`.
+klt
+    ``cv2.calcOpticalFlowPyrLK`` with :data:`LK_PARAMS`.
+klt_fb
+    ``klt`` plus the backward pass of OpenCV's ``samples/python/lk_track.py``:
+    ``d = abs(p0 - p0r).reshape(-1, 2).max(-1)``, ``status = st & (d < 1)``; positions are the
+    forward ones. This is the baseline the paper compared against.
+dis
+    ``cv2.DISOpticalFlow`` (preset MEDIUM) dense flow on the gray images, sampled bilinearly at the
+    points; status is True for finite points inside the image.
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable, Dict, Tuple
+
+import cv2
+import numpy as np
+
+__all__ = ["LK_PARAMS", "METHOD_NAMES", "MethodUnavailable", "get_method", "to_gray",
+           "track_klt", "track_klt_fb", "track_dis", "track_deep"]
+
+#: KLT parameters. OpenCV's ``lk_track.py`` uses ``winSize=(15, 15), maxLevel=2``; the project's
+#: measured reference numbers (KLT 69.5 / 73.3 / 74.5 % at 1 / 2 / 3 px on the shared KITTI pair,
+#: DESIGN.md) used 21x21 windows and 3 levels, which are also ``calcOpticalFlowDeep``'s defaults,
+#: so every method gets these. The criteria are lk_track's.
+LK_PARAMS = dict(
+    winSize=(21, 21),
+    maxLevel=3,
+    criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03),
+)
+
+#: Method names in the order they are run and reported.
+METHOD_NAMES = ("deep", "klt", "klt_fb", "dis")
+
+Result = Tuple[np.ndarray, np.ndarray, float]
+
+
+class MethodUnavailable(RuntimeError):
+    """A method that cannot run here (e.g. ``cvdeeppt`` does not import); the message says why."""
+
+
+def to_gray(img: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` BGR or ``(H, W)`` uint8 -> ``(H, W)`` uint8 gray (gray input is returned as is)."""
+    if img.ndim == 3:
+        return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    return img
+
+
+def _check_pts(pts: np.ndarray) -> np.ndarray:
+    pts = np.ascontiguousarray(pts, np.float32)
+    if pts.ndim != 3 or pts.shape[1:] != (1, 2):
+        raise ValueError(f"pts: expected (N, 1, 2) float32, got {pts.shape}")
+    return pts
+
+
+def _inside(p: np.ndarray, shape) -> np.ndarray:
+    h, w = shape[:2]
+    ok = np.isfinite(p).all(-1)
+    with np.errstate(invalid="ignore"):
+        ok &= (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
+    return ok
+
+
+def track_klt(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
+    """Pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``, :data:`LK_PARAMS`). See the module docstring."""
+    pts = _check_pts(pts)
+    g0, g1 = to_gray(prev), to_gray(next)
+    t0 = time.perf_counter()
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, pts, None, **LK_PARAMS)
+    dt = time.perf_counter() - t0
+    return p1.reshape(-1, 2), st.reshape(-1).astype(bool), dt
+
+
+def track_klt_fb(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
+    """KLT with lk_track's forward-backward check ``d < 1`` px. See the module docstring."""
+    pts = _check_pts(pts)
+    g0, g1 = to_gray(prev), to_gray(next)
+    t0 = time.perf_counter()
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, pts, None, **LK_PARAMS)
+    p0r, st_r, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, **LK_PARAMS)
+    d = abs(pts - p0r).reshape(-1, 2).max(-1)
+    dt = time.perf_counter() - t0
+    status = st.reshape(-1).astype(bool) & (d < 1)
+    return p1.reshape(-1, 2), status, dt
+
+
+_DIS = {}
+
+
+def track_dis(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
+    """DIS dense flow (preset MEDIUM) sampled bilinearly at the points. See the module docstring."""
+    pts = _check_pts(pts)
+    g0, g1 = to_gray(prev), to_gray(next)
+    if "medium" not in _DIS:
+        _DIS["medium"] = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    dis = _DIS["medium"]
+    t0 = time.perf_counter()
+    flow = dis.calc(g0, g1, None)
+    p = pts.reshape(-1, 2)
+    uv = cv2.remap(flow, p[:, 0].reshape(-1, 1), p[:, 1].reshape(-1, 1), cv2.INTER_LINEAR,
+                   borderMode=cv2.BORDER_REPLICATE).reshape(-1, 2)
+    dt = time.perf_counter() - t0
+    return (p + uv).astype(np.float32), _inside(p, g0.shape), dt
+
+
+def _import_deep():
+    try:
+        import cvdeeppt
+        fn = cvdeeppt.calcOpticalFlowDeep
+    except Exception as e:  # any failure to import means the method is not available
+        raise MethodUnavailable(f"deep: cvdeeppt.calcOpticalFlowDeep cannot be imported "
+                                f"({type(e).__name__}: {e})") from None
+    return fn
+
+
+def track_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
+    """Deep-PT through ``cvdeeppt.calcOpticalFlowDeep`` (cv2's contract) with :data:`LK_PARAMS`.
+
+    cvdeeppt caches the features of ``next`` by image content, so a call whose ``prev`` was the
+    previous call's ``next`` reuses them, as it would in a tracking loop; each benchmark pair is
+    timed on its first call. Raises :class:`MethodUnavailable` when cvdeeppt does not import.
+    """
+    fn = _import_deep()
+    pts = _check_pts(pts)
+    g0, g1 = to_gray(prev), to_gray(next)
+    t0 = time.perf_counter()
+    p1, st, _ = fn(g0, g1, pts, None, **LK_PARAMS)
+    dt = time.perf_counter() - t0
+    if p1 is None:  # cv2's answer for empty input
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool), dt
+    return np.asarray(p1, np.float32).reshape(-1, 2), np.asarray(st).reshape(-1).astype(bool), dt
+
+
+_METHODS: Dict[str, Callable[..., Result]] = {
+    "deep": track_deep, "klt": track_klt, "klt_fb": track_klt_fb, "dis": track_dis}
+
+
+def get_method(name: str, warmup: bool = True) -> Callable[..., Result]:
+    """Return the tracking function called ``name`` (one of :data:`METHOD_NAMES`).
+
+    Parameters
+    ----------
+    name : str
+    warmup : bool
+        Run it once on a small seeded random pair so that one-off costs (model loading, OpenCV's
+        first-call set-up) do not land in the first measured call. The warm-up images share no
+        content with any dataset, so no feature cache is primed.
+
+    Raises
+    ------
+    KeyError
+        For an unknown name.
+    MethodUnavailable
+        When the method cannot run here; the message says why.
+    """
+    if name not in _METHODS:
+        raise KeyError(f"unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
+    fn = _METHODS[name]
+    if name == "deep":
+        _import_deep()
+    if warmup:
+        rng = np.random.default_rng(12345)
+        a = cv2.GaussianBlur(rng.integers(0, 256, (96, 128), dtype=np.uint8), (5, 5), 1.5)
+        b = np.roll(a, (1, 2), (0, 1))
+        pts = rng.uniform(20, 76, (16, 1, 2)).astype(np.float32)
+        try:
+            fn(a, b, pts)
+        except MethodUnavailable:
+            raise
+        except Exception as e:
+            raise MethodUnavailable(f"{name}: warm-up call failed ({type(e).__name__}: {e})") from None
+    return fn

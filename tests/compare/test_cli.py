@@ -1,0 +1,179 @@
+"""End-to-end runs of ``python -m compare``."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+
+import compare.methods as methods_mod
+from compare.__main__ import main
+from .helpers import SHARED_DATA
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _results(out: Path) -> dict:
+    return json.loads((out / "results.json").read_text())
+
+
+def _check_flow_metrics(v: dict):
+    assert 0 <= v["acc1"] <= v["acc2"] <= v["acc3"] <= v["acc5"] <= 1
+    assert 0 <= v["kept"] <= 1 and v["n_points"] > 0 and v["seconds"] > 0
+    assert v["median_epe"] >= 0
+
+
+def test_help_from_the_command_line():
+    r = subprocess.run([sys.executable, "-m", "compare", "--help"], cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0
+    for flag in ("--kitti", "--kitti-gt", "--mis", "--sintel", "--chairs", "--hpatches", "--methods",
+                 "--max-motion", "--points", "--seed", "--out"):
+        assert flag in r.stdout
+
+
+def test_default_run_end_to_end(tmp_path, capsys):
+    out = tmp_path / "res"
+    assert main(["--methods", "klt,klt_fb,dis", "--points", "100", "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "## default_kitti" in printed and "| klt_fb |" in printed and "Deep-PT (paper)" in printed
+    res = _results(out)
+    assert set(res) == {"default_kitti", "default_mis"}
+    assert set(res["default_kitti"]) == {"all", "motion<=18"}
+    for subset in res["default_kitti"].values():
+        assert set(subset) == {"klt", "klt_fb", "dis"}
+        for v in subset.values():
+            _check_flow_metrics(v)
+    k = res["default_kitti"]["all"]
+    assert k["klt"]["n_points"] == 400  # 4 pairs x 100 points
+    # forward-backward returns the forward positions: same accuracy, fewer points kept
+    assert k["klt_fb"]["acc3"] == k["klt"]["acc3"] and k["klt_fb"]["kept"] <= k["klt"]["kept"]
+    assert 0.5 < k["klt"]["acc3"] < 0.99 and 0.5 < k["dis"]["acc3"] < 0.99
+    assert res["default_kitti"]["motion<=18"]["klt"]["n_points"] < 400
+    mis = res["default_mis"]
+    h = mis["homography"]["klt_fb"]
+    assert set(h) >= {"backproj_mean", "backproj_std", "inlier3", "inlier5"}
+    assert 0 <= h["inlier3"] <= h["inlier5"] <= 1 and h["backproj_mean"] > 0
+    t = mis["tracks"]["dis"]
+    assert 0 <= t["track_acc1"] <= t["track_acc2"] <= t["track_acc4"] <= t["track_acc8"] <= 1
+    assert 0 < t["survival"] <= 1
+    for png in ("accuracy_default_kitti.png", "accuracy_default_mis.png", "seconds.png",
+                "qualitative_default_kitti.png", "qualitative_default_mis.png"):
+        img = cv2.imread(str(out / png))
+        assert img is not None and img.shape[0] > 100, png
+    report = (out / "report.md").read_text()
+    assert "78.2" in report and "2.71 ± 2.81" in report
+    run = json.loads((out / "run.json").read_text())
+    assert run["embedded_default"] and run["points"] == 100
+
+
+def test_bad_paths_are_reported_and_the_run_goes_on(tmp_path, chairs_root, capsys):
+    out = tmp_path / "res"
+    (tmp_path / "empty").mkdir()
+    missing = tmp_path / "missing_kitti"
+    rc = main(["--kitti", str(missing), "--sintel", str(tmp_path / "empty"), "--chairs", str(chairs_root),
+               "--methods", "klt", "--points", "50", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert str(missing) in err and str(tmp_path / "empty") in err
+    res = _results(out)
+    assert list(res) == ["chairs"]
+    assert res["chairs"]["all"]["klt"]["acc1"] > 0.8  # pure shifts of a smooth texture
+
+
+def test_nothing_readable_exits_nonzero(tmp_path, capsys):
+    assert main(["--kitti", str(tmp_path / "nope"), "--methods", "klt", "--out", str(tmp_path / "o"),
+                 "--no-progress"]) == 1
+    assert "nope" in capsys.readouterr().err
+
+
+def test_unknown_method_is_an_argument_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--methods", "klt,rlof"])
+    assert e.value.code == 2 and "rlof" in capsys.readouterr().err
+
+
+def test_deep_unavailable_is_one_message_and_the_rest_runs(tmp_path, chairs_root, capsys, monkeypatch):
+    def broken():
+        raise methods_mod.MethodUnavailable("deep: cvdeeppt.calcOpticalFlowDeep cannot be imported (test)")
+
+    monkeypatch.setattr(methods_mod, "_import_deep", broken)
+    out = tmp_path / "res"
+    assert main(["--chairs", str(chairs_root), "--methods", "deep,klt", "--points", "30", "--out", str(out),
+                 "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("cvdeeppt.calcOpticalFlowDeep cannot be imported") == 1
+    assert list(_results(out)["chairs"]["all"]) == ["klt"]
+    assert "deep" in json.loads((out / "run.json").read_text())["unavailable"]
+
+
+def test_a_method_failing_mid_run_is_left_out(tmp_path, chairs_root, capsys, monkeypatch):
+    calls = {"n": 0}
+    real = methods_mod.track_dis
+
+    def flaky(prev, nxt, pts):
+        calls["n"] += 1
+        if calls["n"] >= 3:  # warm-up and first pair succeed
+            raise RuntimeError("boom")
+        return real(prev, nxt, pts)
+
+    monkeypatch.setitem(methods_mod._METHODS, "dis", flaky)
+    out = tmp_path / "res"
+    assert main(["--chairs", str(chairs_root), "--methods", "klt,dis", "--points", "30", "--out", str(out),
+                 "--no-progress"]) == 0
+    assert "method dis failed" in capsys.readouterr().err
+    res = _results(out)
+    assert list(res["chairs"]["all"]) == ["klt"]
+    assert "boom" in json.loads((out / "run.json").read_text())["failed"]["dis"]
+
+
+def _deep_importable() -> bool:
+    try:
+        from cvdeeppt import calcOpticalFlowDeep  # noqa: F401
+    except Exception:
+        return False
+    return True
+
+
+needs_deep = pytest.mark.skipif(not _deep_importable(), reason="cvdeeppt.calcOpticalFlowDeep cannot be imported")
+
+
+@needs_deep
+def test_deep_runs_through_the_harness(tmp_path, chairs_root):
+    """deep gets the same points as the others and its numbers land in the results (quality is
+    cvdeeppt's own tests' business; here the harness is checked)."""
+    out = tmp_path / "res"
+    assert main(["--chairs", str(chairs_root), "--methods", "deep,klt", "--points", "40", "--out", str(out),
+                 "--no-progress"]) == 0
+    res = _results(out)["chairs"]["all"]
+    assert set(res) == {"deep", "klt"}
+    _check_flow_metrics(res["deep"])
+    assert res["deep"]["n_points"] == res["klt"]["n_points"]
+    assert json.loads((out / "run.json").read_text())["failed"] == {}
+
+
+@needs_deep
+@pytest.mark.slow
+def test_default_run_with_deep(tmp_path):
+    out = tmp_path / "res"
+    assert main(["--methods", "deep,klt_fb", "--points", "100", "--out", str(out), "--no-progress"]) == 0
+    res = _results(out)
+    for subset in res["default_kitti"].values():
+        assert set(subset) == {"deep", "klt_fb"}
+        _check_flow_metrics(subset["deep"])
+        assert subset["deep"]["n_points"] == subset["klt_fb"]["n_points"]
+    assert set(res["default_mis"]["homography"]) == {"deep", "klt_fb"}
+    assert set(res["default_mis"]["tracks"]) == {"deep", "klt_fb"}
+
+
+@pytest.mark.skipif(not (SHARED_DATA / "kitti2015").is_dir(), reason=f"{SHARED_DATA} absent")
+def test_shared_kitti_numbers_are_sane(tmp_path):
+    """KLT with 21x21 windows and 3 levels measured 74.5 % within 3 px on this pair (DESIGN.md)."""
+    out = tmp_path / "res"
+    assert main(["--kitti", str(SHARED_DATA / "kitti2015"), "--methods", "klt,klt_fb", "--out", str(out),
+                 "--no-progress"]) == 0
+    k = _results(out)["kitti2015_occ"]["all"]
+    assert k["klt_fb"]["n_points"] >= 500
+    assert 0.65 <= k["klt_fb"]["acc3"] <= 0.85
+    assert k["klt_fb"]["acc3"] == k["klt"]["acc3"] and k["klt_fb"]["kept"] < k["klt"]["kept"]
