@@ -100,12 +100,13 @@ def flow_summary(err: np.ndarray, status: np.ndarray, seconds: Sequence[float]) 
     -------
     dict
         ``acc1, acc2, acc3, acc5`` (:func:`accuracy`, all points, a lost point counts with the position
-        returned), ``kept`` (:func:`kept_share`), ``acc1_kept`` (:func:`accuracy_kept` at 1 px),
+        returned), ``kept`` (:func:`kept_share`), ``acc1_kept``, ``acc3_kept`` (:func:`accuracy_kept` at 1 and 3 px),
         ``median_epe`` (:func:`median_error`), ``seconds`` (mean seconds per call), ``n_points`` (N).
     """
     out = {f"acc{k}": accuracy(err, k) for k in FLOW_THRESHOLDS}
     out["kept"] = kept_share(status)
     out["acc1_kept"] = accuracy_kept(err, status, 1)
+    out["acc3_kept"] = accuracy_kept(err, status, 3)
     out["median_epe"] = median_error(err)
     out["seconds"] = _mean(np.asarray(list(seconds), np.float64))
     out["n_points"] = int(np.asarray(err).size)

@@ -26,7 +26,9 @@ HALF_RF = RECEPTIVE_FIELD // 2
 DEFAULTS = {
     "score_threshold": 0.5,   # status 0 when the tracking score (sigmoid of the score head) is below
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
+    "refine_levels": 0,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_max_shift": 1.0,  # the refinement is kept only where it moves the point at most this far (px)
+    "refine_fb": 0.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
     "chunk": 512,             # points per batched window gather (bounds memory)
     "cache_size": 4,          # images whose feature pyramids are kept (keyed by content hash)
     "min_level_size": 24,     # a pyramid level is built only while both sides are at least this
@@ -204,23 +206,38 @@ class DeepTracker:
         on_border = (peak_xy == 0).any(1) | (peak_xy == WINDOW - 1).any(1)
         min_eig = np.zeros(n, np.float32)
         if self.options["refine"] or min_eigenvalues:
-            lk_flags = cv2.OPTFLOW_USE_INITIAL_FLOW | (cv2.OPTFLOW_LK_GET_MIN_EIGENVALS if min_eigenvalues else 0)
-            lk, st, err = cv2.calcOpticalFlowPyrLK(
-                prev_gray, next_gray, p.astype(np.float32).reshape(-1, 1, 2),
-                est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size), maxLevel=0,
-                criteria=criteria, flags=lk_flags, minEigThreshold=min_eig_threshold)
-            lk = lk.reshape(-1, 2).astype(np.float64)
-            if min_eigenvalues:
-                min_eig[idx] = err.ravel()
-            if self.options["refine"]:
-                keep = (st.ravel() > 0) & np.isfinite(lk).all(1)
-                keep &= np.linalg.norm(lk - est, axis=1) <= self.options["refine_max_shift"]
-                est[keep] = lk[keep]
+            est, eig = self._refine(prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold,
+                                    min_eigenvalues)
+            min_eig[idx] = eig
         inside = (est[:, 0] >= 0) & (est[:, 0] <= w - 1) & (est[:, 1] >= 0) & (est[:, 1] <= h - 1)
         out[idx] = est.astype(np.float32)
         score[idx] = sc
         found[idx] = inside & ~on_border & (sc >= self.options["score_threshold"])
         return TrackResult(out, found, score, min_eig)
+
+    def _refine(self, prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold, min_eigenvalues):
+        """Lucas-Kanade seeded by the deep estimate, kept only where it agrees with it."""
+        o = self.options
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW | (cv2.OPTFLOW_LK_GET_MIN_EIGENVALS if min_eigenvalues else 0)
+        p32 = p.astype(np.float32).reshape(-1, 1, 2)
+        lk, st, err = cv2.calcOpticalFlowPyrLK(
+            prev_gray, next_gray, p32, est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size),
+            maxLevel=o["refine_levels"], criteria=criteria, flags=flags, minEigThreshold=min_eig_threshold)
+        eig = err.ravel().astype(np.float32) if min_eigenvalues else np.zeros(len(p), np.float32)
+        if not o["refine"]:
+            return est, eig
+        lk = lk.reshape(-1, 2).astype(np.float64)
+        keep = (st.ravel() > 0) & np.isfinite(lk).all(1)
+        keep &= np.linalg.norm(lk - est, axis=1) <= o["refine_max_shift"]
+        if o["refine_fb"] > 0:
+            back, st_b, _ = cv2.calcOpticalFlowPyrLK(
+                next_gray, prev_gray, lk.astype(np.float32).reshape(-1, 1, 2), p32.copy(),
+                winSize=tuple(win_size), maxLevel=o["refine_levels"], criteria=criteria,
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW, minEigThreshold=min_eig_threshold)
+            keep &= (st_b.ravel() > 0) & (np.abs(back.reshape(-1, 2) - p).max(1) < o["refine_fb"])
+        out = est.copy()
+        out[keep] = lk[keep]
+        return out, eig
 
     # -- detection -------------------------------------------------------------------------------
     @torch.inference_mode()

@@ -43,7 +43,7 @@ def test_median_error_includes_lost_points():
 def test_flow_summary():
     s = M.flow_summary(ERR, STATUS, [0.1, 0.3])
     assert s == pytest.approx({"acc1": 0.4, "acc2": 0.6, "acc3": 0.8, "acc5": 0.8, "kept": 0.6,
-                               "acc1_kept": 1 / 3, "median_epe": 1.5, "seconds": 0.2, "n_points": 5})
+                               "acc1_kept": 1 / 3, "acc3_kept": 1.0, "median_epe": 1.5, "seconds": 0.2, "n_points": 5})
     assert isinstance(s["n_points"], int)
 
 

@@ -1,0 +1,73 @@
+"""The core issue's bar on real data (../shared/data; skipped when absent).
+
+Same protocol as ``python -m compare``: points at Harris corners and SIFT keypoints moved by up to
+2 px, kept where the ground truth is valid; forward-backward KLT with lk_track's check, and DIS.
+"""
+import cv2
+import numpy as np
+import pytest
+
+from compare.benchmark import evaluate, load_methods
+from compare.datasets.io import read_flo, read_mask
+from compare.datasets.kitti import read_kitti
+from compare.datasets.sintel import read_sintel
+
+from cvdeeppt import calcOpticalFlowDeep, goodFeaturesToTrackDeep
+
+
+@pytest.fixture(scope="module")
+def results(shared_data):
+    datasets = [read_kitti(shared_data / "kitti2015")] + read_sintel(shared_data / "sintel")
+    methods, unavailable = load_methods(["deep", "klt_fb", "dis"])
+    assert not unavailable, unavailable
+    out, failed = evaluate(datasets, methods, points=1000, seed=0, progress=False)
+    assert not failed, failed
+    return {r.name: r.metrics["all"] for r in out}
+
+
+DATASETS = ["kitti2015_occ", "sintel_clean", "sintel_final"]
+
+
+def _acc(results, name):
+    return {m: [100 * results[name][m][f"acc{k}"] for k in (1, 2, 3)] for m in ("deep", "klt_fb", "dis")}
+
+
+@pytest.mark.parametrize("name", DATASETS)
+def test_beats_forward_backward_klt_by_10_points(results, name):
+    a = _acc(results, name)
+    assert a["deep"][0] >= a["klt_fb"][0] + 10 and a["deep"][2] >= a["klt_fb"][2] + 10, a
+
+
+@pytest.mark.parametrize("name", DATASETS)
+def test_beats_dis(results, name):
+    a = _acc(results, name)
+    assert all(d > s for d, s in zip(a["deep"], a["dis"])), a
+
+
+@pytest.mark.parametrize("name", DATASETS)
+def test_kept_points_are_right(results, name):
+    m = results[name]["deep"]
+    assert m["kept"] > 0.3, m
+    assert m["acc3_kept"] >= 0.95, m
+
+
+def test_deep_detector_beats_good_features_to_track(shared_data):
+    """Points of goodFeaturesToTrackDeep are tracked within 1 px more often than cv2's corners."""
+    root = shared_data / "sintel" / "training"
+    rates = {"deep": [], "cv2": []}
+    for flo in sorted((root / "flow").glob("*/frame_*.flo")):
+        scene, frame = flo.parent.name, flo.stem
+        nxt = f"frame_{int(frame.split('_')[1]) + 1:04d}.png"
+        a = cv2.imread(str(root / "clean" / scene / f"{frame}.png"), cv2.IMREAD_GRAYSCALE)
+        b = cv2.imread(str(root / "clean" / scene / nxt), cv2.IMREAD_GRAYSCALE)
+        flow = read_flo(flo)
+        occ = read_mask(root / "occlusions" / scene / f"{frame}.png")
+        for name, pts in (("deep", goodFeaturesToTrackDeep(a, 500, 0.01, 7)),
+                          ("cv2", cv2.goodFeaturesToTrack(a, 500, 0.01, 7))):
+            p = pts.reshape(-1, 2)
+            xi, yi = np.rint(p[:, 0]).astype(int), np.rint(p[:, 1]).astype(int)
+            truth = p + flow[yi, xi]
+            out, _, _ = calcOpticalFlowDeep(a, b, p.reshape(-1, 1, 2).copy(), None)
+            err = np.linalg.norm(out.reshape(-1, 2) - truth, axis=1)
+            rates[name].append((err <= 1)[~occ[yi, xi]].mean())
+    assert np.mean(rates["deep"]) > np.mean(rates["cv2"]), rates
