@@ -1,5 +1,7 @@
 """cvdeeppt: the Deep-PT sparse point tracker as an OpenCV drop-in."""
 from .api import InputError, calcOpticalFlowDeep, goodFeaturesToTrackDeep
+from .pipeline import PointTracker, Tracks
+from .plugin import SparseDeepOpticalFlow, install, installed, uninstall
 from .tracker import DEFAULTS, DeepTracker
 from .weights import WeightsError, load_pretrained
 
@@ -9,8 +11,14 @@ __all__ = [
     "DEFAULTS",
     "DeepTracker",
     "InputError",
+    "PointTracker",
+    "SparseDeepOpticalFlow",
+    "Tracks",
     "WeightsError",
     "calcOpticalFlowDeep",
     "goodFeaturesToTrackDeep",
+    "install",
+    "installed",
     "load_pretrained",
+    "uninstall",
 ]

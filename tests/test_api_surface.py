@@ -7,7 +7,8 @@ import cvdeeppt
 
 def test_public_names():
     expected = {"DEFAULTS", "DeepTracker", "InputError", "WeightsError", "calcOpticalFlowDeep",
-                "goodFeaturesToTrackDeep", "load_pretrained"}
+                "goodFeaturesToTrackDeep", "load_pretrained",
+                "PointTracker", "SparseDeepOpticalFlow", "Tracks", "install", "installed", "uninstall"}
     assert expected <= set(cvdeeppt.__all__)
     for name in cvdeeppt.__all__:
         assert hasattr(cvdeeppt, name), name
