@@ -5,21 +5,19 @@
 Deep-PT, so an existing pipeline (lk_track.py and the like) runs on Deep-PT without an edited line;
 ``uninstall()`` puts OpenCV's own functions back (the very same objects).
 
-Calls to ``cv2.calcOpticalFlowPyrLK`` / ``cv2.goodFeaturesToTrack`` made from inside cvdeeppt itself
-(the Lucas-Kanade refinement step of the tracker, ``PointTracker(method="klt")``) always reach
-OpenCV, replaced or not.
+cvdeeppt itself (the Lucas-Kanade refinement step of the tracker, ``PointTracker(method="klt")``)
+calls OpenCV's own functions, captured at import in :mod:`cvdeeppt._opencv`, replaced or not.
 """
 from __future__ import annotations
 
 import functools
-import sys
 import threading
 from contextlib import contextmanager
 
 import cv2
 import numpy as np
 
-from . import api
+from . import _opencv, api
 from .api import InputError, _criteria, _describe, _int, _win_size
 
 __all__ = ["SparseDeepOpticalFlow", "install", "installed", "opencv_function", "uninstall"]
@@ -29,7 +27,8 @@ _ADDED = ("calcOpticalFlowDeep", "goodFeaturesToTrackDeep")
 _REPLACED = ("calcOpticalFlowPyrLK", "goodFeaturesToTrack")
 _NAMES = _ADDED + _REPLACED
 # OpenCV's own functions, captured when cvdeeppt is imported (before anything can be installed)
-_OPENCV = {name: getattr(cv2, name, _MISSING) for name in _NAMES}
+_OPENCV = {name: getattr(cv2, name, _MISSING) for name in _ADDED}
+_OPENCV.update(calcOpticalFlowPyrLK=_opencv.calcOpticalFlowPyrLK, goodFeaturesToTrack=_opencv.goodFeaturesToTrack)
 _lock = threading.RLock()
 
 
@@ -41,38 +40,20 @@ def opencv_function(name: str):
     return _OPENCV[name]
 
 
-def _called_from_cvdeeppt() -> bool:
-    """True when the caller of the replacement (two frames up) is a module of this package."""
-    caller = sys._getframe(2).f_globals.get("__name__", "")
-    return caller == "cvdeeppt" or caller.startswith("cvdeeppt.")
-
-
 def _replacement_flow():
-    deep = api.calcOpticalFlowDeep
-    original = _OPENCV["calcOpticalFlowPyrLK"]
-
-    @functools.wraps(deep)
+    @functools.wraps(api.calcOpticalFlowDeep)
     def calcOpticalFlowPyrLK(*args, **kwargs):
-        if _called_from_cvdeeppt():
-            return original(*args, **kwargs)
-        return deep(*args, **kwargs)
+        return api.calcOpticalFlowDeep(*args, **kwargs)
 
     calcOpticalFlowPyrLK.__cvdeeppt__ = True
     return calcOpticalFlowPyrLK
 
 
 def _replacement_features():
-    deep = api.goodFeaturesToTrackDeep
-    original = _OPENCV["goodFeaturesToTrack"]
-
-    @functools.wraps(deep)
+    @functools.wraps(api.goodFeaturesToTrackDeep)
     def goodFeaturesToTrack(*args, gradientSize=None, **kwargs):
         # ``gradientSize`` (the second cv2 overload's keyword) has no meaning for the learned detector
-        if _called_from_cvdeeppt():
-            if gradientSize is not None:
-                kwargs["gradientSize"] = gradientSize
-            return original(*args, **kwargs)
-        return deep(*args, **kwargs)
+        return api.goodFeaturesToTrackDeep(*args, **kwargs)
 
     goodFeaturesToTrack.__cvdeeppt__ = True
     return goodFeaturesToTrack

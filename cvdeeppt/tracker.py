@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from . import _opencv
 from .model import RADIUS, RECEPTIVE_FIELD, WINDOW, DeepPT, correlate, gather_windows, normalize, subpixel_peak
 from .weights import load_pretrained
 
@@ -25,6 +26,7 @@ HALF_RF = RECEPTIVE_FIELD // 2
 
 DEFAULTS = {
     "score_threshold": 0.5,   # status 0 when the tracking score (sigmoid of the score head) is below
+    "keep_initial": True,     # also search around the initial guess at every level below the top
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 0,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_max_shift": 1.0,  # the refinement is kept only where it moves the point at most this far (px)
@@ -144,6 +146,25 @@ class DeepTracker:
         logits = correlate(vec, windows).masked_fill(~inside, float("-inf"))
         return logits
 
+    def _search(self, prev_map, next_map, q, centre):
+        """Match integer query pixels ``q`` (n, 2) in windows around ``centre`` (n, 2), one level.
+
+        Returns the sub-pixel positions found (n, 2) float64 and the logits (n, 37, 37).
+        """
+        _, lh, lw = next_map.shape
+        c = np.rint(centre)
+        c[:, 0] = np.clip(c[:, 0], -RADIUS, lw - 1 + RADIUS)
+        c[:, 1] = np.clip(c[:, 1], -RADIUS, lh - 1 + RADIUS)
+        chunk = self.options["chunk"]
+        new = np.empty_like(c)
+        logits = []
+        for a in range(0, len(q), chunk):
+            lg = self._match(prev_map, next_map, q[a:a + chunk].astype(np.int64), c[a:a + chunk].astype(np.int64))
+            offset, _ = subpixel_peak(lg)
+            new[a:a + chunk] = c[a:a + chunk] + offset.cpu().double().numpy()
+            logits.append(lg)
+        return new, torch.cat(logits)
+
     @torch.inference_mode()
     def track(self, prev_gray: np.ndarray, next_gray: np.ndarray, points: np.ndarray,
               guess: np.ndarray | None = None, max_level: int = 3, win_size=(21, 21),
@@ -172,31 +193,32 @@ class DeepTracker:
             return TrackResult(out, found, score, np.zeros(n, np.float32))
         p = pts[idx]
         flow = np.zeros_like(p) if guess is None else guess[idx].astype(np.float64) - p
+        initial = flow.copy()
         prev_pyr, next_pyr = self.pyramid(prev_gray), self.pyramid(next_gray)
         top = self.max_level((h, w), max_level)
-        chunk = self.options["chunk"]
-        final_logits = []
         for level in range(top, -1, -1):
             s = 2.0 ** level
             prev_map, next_map = self.features(prev_pyr, level), self.features(next_pyr, level)
             _, lh, lw = prev_map.shape
             pl = p / s
             q = np.stack([np.clip(np.rint(pl[:, 0]), 0, lw - 1), np.clip(np.rint(pl[:, 1]), 0, lh - 1)], 1)
-            d = flow / s
-            centre = np.rint(q + d)
-            centre[:, 0] = np.clip(centre[:, 0], -RADIUS, lw - 1 + RADIUS)
-            centre[:, 1] = np.clip(centre[:, 1], -RADIUS, lh - 1 + RADIUS)
-            new = np.empty_like(p)
-            for a in range(0, len(p), chunk):
-                logits = self._match(prev_map, next_map, q[a:a + chunk].astype(np.int64),
-                                     centre[a:a + chunk].astype(np.int64))
-                offset, _ = subpixel_peak(logits)
-                new[a:a + chunk] = centre[a:a + chunk] + offset.cpu().double().numpy()
-                if level == 0:
-                    final_logits.append(logits)
+            # hypotheses: the estimate handed down by the coarser level, and the initial guess (so a
+            # wrong coarse match cannot pull a slow point away); the higher peak logit wins
+            hyps = [flow] if level == top or not self.options["keep_initial"] else [flow, initial]
+            best = None
+            for hyp in hyps:
+                new, logits = self._search(prev_map, next_map, q, q + hyp / s)
+                peak = logits.flatten(1).max(1).values
+                if best is None:
+                    best = (new, logits, peak)
+                else:
+                    better = (peak > best[2]).cpu().numpy()
+                    t = torch.from_numpy(better).to(peak.device)
+                    best = (np.where(better[:, None], new, best[0]),
+                            torch.where(t[:, None, None], logits, best[1]), torch.maximum(peak, best[2]))
+            new, logits, _ = best
             # flow of the point itself: the query pixel's motion applied to the sub-pixel position
             flow = (new - q) * s
-        logits = torch.cat(final_logits)
         prob = torch.softmax(logits.flatten(1), 1).view_as(logits)
         peak = logits.flatten(1).max(1).values
         sc = torch.sigmoid(self.net.score(prob, peak)).cpu().numpy().astype(np.float32)
@@ -220,7 +242,7 @@ class DeepTracker:
         o = self.options
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW | (cv2.OPTFLOW_LK_GET_MIN_EIGENVALS if min_eigenvalues else 0)
         p32 = p.astype(np.float32).reshape(-1, 1, 2)
-        lk, st, err = cv2.calcOpticalFlowPyrLK(
+        lk, st, err = _opencv.calcOpticalFlowPyrLK(
             prev_gray, next_gray, p32, est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size),
             maxLevel=o["refine_levels"], criteria=criteria, flags=flags, minEigThreshold=min_eig_threshold)
         eig = err.ravel().astype(np.float32) if min_eigenvalues else np.zeros(len(p), np.float32)
@@ -230,7 +252,7 @@ class DeepTracker:
         keep = (st.ravel() > 0) & np.isfinite(lk).all(1)
         keep &= np.linalg.norm(lk - est, axis=1) <= o["refine_max_shift"]
         if o["refine_fb"] > 0:
-            back, st_b, _ = cv2.calcOpticalFlowPyrLK(
+            back, st_b, _ = _opencv.calcOpticalFlowPyrLK(
                 next_gray, prev_gray, lk.astype(np.float32).reshape(-1, 1, 2), p32.copy(),
                 winSize=tuple(win_size), maxLevel=o["refine_levels"], criteria=criteria,
                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW, minEigThreshold=min_eig_threshold)
