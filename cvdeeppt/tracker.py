@@ -27,6 +27,7 @@ HALF_RF = RECEPTIVE_FIELD // 2
 DEFAULTS = {
     "score_threshold": 0.5,   # status 0 when the tracking score (sigmoid of the score head) is below
     "keep_initial": True,     # also search around the initial guess at every level below the top
+    "klt_hypothesis": False,  # also search, at level 0, around where pyramidal Lucas-Kanade went
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 0,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_max_shift": 1.0,  # the refinement is kept only where it moves the point at most this far (px)
@@ -194,6 +195,8 @@ class DeepTracker:
         p = pts[idx]
         flow = np.zeros_like(p) if guess is None else guess[idx].astype(np.float64) - p
         initial = flow.copy()
+        klt = self._klt_flow(prev_gray, next_gray, p, initial, max_level, win_size, criteria) \
+            if self.options["klt_hypothesis"] else None
         prev_pyr, next_pyr = self.pyramid(prev_gray), self.pyramid(next_gray)
         top = self.max_level((h, w), max_level)
         for level in range(top, -1, -1):
@@ -205,6 +208,8 @@ class DeepTracker:
             # hypotheses: the estimate handed down by the coarser level, and the initial guess (so a
             # wrong coarse match cannot pull a slow point away); the higher peak logit wins
             hyps = [flow] if level == top or not self.options["keep_initial"] else [flow, initial]
+            if level == 0 and klt is not None:
+                hyps.append(klt)
             best = None
             for hyp in hyps:
                 new, logits = self._search(prev_map, next_map, q, q + hyp / s)
@@ -236,6 +241,17 @@ class DeepTracker:
         score[idx] = sc
         found[idx] = inside & ~on_border & (sc >= self.options["score_threshold"])
         return TrackResult(out, found, score, min_eig)
+
+    def _klt_flow(self, prev_gray, next_gray, p, initial, max_level, win_size, criteria):
+        """Pyramidal Lucas-Kanade flow from the initial guess (the initial guess where it fails)."""
+        p32 = p.astype(np.float32).reshape(-1, 1, 2)
+        lk, st, _ = _opencv.calcOpticalFlowPyrLK(
+            prev_gray, next_gray, p32, (p + initial).astype(np.float32).reshape(-1, 1, 2),
+            winSize=tuple(win_size), maxLevel=max_level, criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        flow = lk.reshape(-1, 2).astype(np.float64) - p
+        bad = (st.ravel() == 0) | ~np.isfinite(flow).all(1)
+        flow[bad] = initial[bad]
+        return flow
 
     def _refine(self, prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold, min_eigenvalues):
         """Lucas-Kanade seeded by the deep estimate, kept only where it agrees with it."""

@@ -160,3 +160,56 @@ def test_features_bad_input(kwargs, match):
     args.update(kwargs)
     with pytest.raises(InputError, match=match):
         goodFeaturesToTrackDeep(**args)
+
+
+# -- state: cache, threads, determinism, inputs left alone ---------------------------------------
+
+def test_cache_follows_content_not_the_buffer(pair):
+    """A buffer refilled in place (as cap.read(frame) does) must not hit a stale cache entry."""
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [100, 70]])
+    frame = nxt.copy()
+    first, _, _ = calcOpticalFlowDeep(prev, frame, pts)
+    frame[...] = np.roll(nxt, 4, axis=1)  # same object, new content: the scene moved 4 px further
+    second, _, _ = calcOpticalFlowDeep(prev, frame, pts)
+    fresh, _, _ = calcOpticalFlowDeep(prev, frame.copy(), pts)
+    np.testing.assert_array_equal(second, fresh)
+    assert np.abs(second[:, 0] - first[:, 0] - 4).max() < 1.0
+
+
+def test_threads_and_repeated_calls_agree(pair):
+    import threading
+
+    prev, nxt = pair
+    rng = np.random.default_rng(4)
+    jobs = [(prev, nxt, rng.uniform(25, 95, (40, 1, 2)).astype(np.float32)) for _ in range(2)]
+    jobs.append((nxt, prev, rng.uniform(25, 95, (40, 1, 2)).astype(np.float32)))
+    sequential = [calcOpticalFlowDeep(*j) for j in jobs]
+    cvdeeppt.api.get_tracker()._cache.clear()
+    out = [None] * len(jobs)
+
+    def run(i):
+        out[i] = calcOpticalFlowDeep(*jobs[i])
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(len(jobs))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for a, b in zip(sequential, out):
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_read_only_and_non_contiguous_inputs(pair):
+    prev, nxt = pair
+    big = np.repeat(np.repeat(prev, 2, 0), 2, 1)[::2, ::2]  # a strided view equal to prev
+    assert not big.flags.c_contiguous
+    ro = nxt.copy()
+    ro.setflags(write=False)
+    pts = np.float32([[60, 60]])
+    pts.setflags(write=False)
+    a = calcOpticalFlowDeep(big, ro, pts)
+    b = calcOpticalFlowDeep(prev, nxt, pts.copy())
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
