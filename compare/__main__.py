@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from .benchmark import evaluate, load_methods
 from .datasets import DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, write_default
-from .methods import METHOD_NAMES
+from .methods import DEFAULT_METHODS, METHOD_NAMES
 from .report import markdown_tables, write_outputs
 
 __all__ = ["main", "build_parser", "DEFAULT_POINTS", "DEFAULT_POINTS_EMBEDDED"]
@@ -70,8 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="FlyingChairs folder (searched recursively)")
     g.add_argument("--hpatches", metavar="ROOT", action="append", default=[],
                    help="HPatches sequence folder or a folder of sequences")
-    p.add_argument("--methods", type=_methods_arg, default=list(METHOD_NAMES),
-                   help=f"comma-separated, from {','.join(METHOD_NAMES)} (default: all)")
+    p.add_argument("--methods", type=_methods_arg, default=list(DEFAULT_METHODS),
+                   help=f"comma-separated, from {','.join(METHOD_NAMES)} (default: {','.join(DEFAULT_METHODS)})")
     p.add_argument("--max-motion", type=float, default=18.0, metavar="PX",
                    help="bound of the small-motion subset (default 18 px, the paper's training range)")
     p.add_argument("--points", type=int, default=None, metavar="N",

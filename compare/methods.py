@@ -20,6 +20,11 @@ klt_fb
     ``klt`` plus the backward pass of OpenCV's ``samples/python/lk_track.py``:
     ``d = abs(p0 - p0r).reshape(-1, 2).max(-1)``, ``status = st & (d < 1)``; positions are the
     forward ones. This is the baseline the paper compared against.
+deep_raw, deep_c2f
+    Ablations of ``deep`` (through :class:`cvdeeppt.DeepTracker`, the same weights): ``deep_raw``
+    without the final Lucas-Kanade refinement (the score map's quadratic peak fit only);
+    ``deep_c2f`` with plain coarse-to-fine search (no second window around the initial guess).
+    Not run unless asked for with ``--methods``.
 dis
     ``cv2.DISOpticalFlow`` (preset MEDIUM) dense flow on the gray images, sampled bilinearly at the
     points; status is True for finite points inside the image.
@@ -32,7 +37,7 @@ from typing import Callable, Dict, Tuple
 import cv2
 import numpy as np
 
-__all__ = ["LK_PARAMS", "METHOD_NAMES", "MethodUnavailable", "get_method", "to_gray",
+__all__ = ["DEFAULT_METHODS", "LK_PARAMS", "METHOD_NAMES", "MethodUnavailable", "get_method", "to_gray",
            "track_klt", "track_klt_fb", "track_dis", "track_deep"]
 
 #: KLT parameters. OpenCV's ``lk_track.py`` uses ``winSize=(15, 15), maxLevel=2``; the project's
@@ -46,7 +51,9 @@ LK_PARAMS = dict(
 )
 
 #: Method names in the order they are run and reported.
-METHOD_NAMES = ("deep", "klt", "klt_fb", "dis")
+METHOD_NAMES = ("deep", "deep_raw", "deep_c2f", "klt", "klt_fb", "dis")
+#: What runs when ``--methods`` is not given.
+DEFAULT_METHODS = ("deep", "klt", "klt_fb", "dis")
 
 Result = Tuple[np.ndarray, np.ndarray, float]
 
@@ -147,8 +154,32 @@ def track_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     return np.asarray(p1, np.float32).reshape(-1, 2), np.asarray(st).reshape(-1).astype(bool), dt
 
 
+_ABLATIONS = {"deep_raw": dict(refine=False), "deep_c2f": dict(keep_initial=False)}
+_ABLATION_TRACKERS: Dict[str, object] = {}
+
+
+def _track_ablation(name: str) -> Callable[..., Result]:
+    def track(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
+        _import_deep()
+        import cvdeeppt
+
+        if name not in _ABLATION_TRACKERS:
+            _ABLATION_TRACKERS[name] = cvdeeppt.DeepTracker("deeppt", **_ABLATIONS[name])
+        tracker = _ABLATION_TRACKERS[name]
+        pts = _check_pts(pts)
+        g0, g1 = to_gray(prev), to_gray(next)
+        t0 = time.perf_counter()
+        r = tracker.track(g0, g1, pts.reshape(-1, 2), None, LK_PARAMS["maxLevel"], LK_PARAMS["winSize"],
+                          LK_PARAMS["criteria"])
+        return r.points, r.found, time.perf_counter() - t0
+
+    track.__doc__ = f"``{name}``: an ablation of ``deep``, see the module docstring."
+    return track
+
+
 _METHODS: Dict[str, Callable[..., Result]] = {
-    "deep": track_deep, "klt": track_klt, "klt_fb": track_klt_fb, "dis": track_dis}
+    "deep": track_deep, "deep_raw": _track_ablation("deep_raw"), "deep_c2f": _track_ablation("deep_c2f"),
+    "klt": track_klt, "klt_fb": track_klt_fb, "dis": track_dis}
 
 
 def get_method(name: str, warmup: bool = True) -> Callable[..., Result]:
@@ -172,7 +203,7 @@ def get_method(name: str, warmup: bool = True) -> Callable[..., Result]:
     if name not in _METHODS:
         raise KeyError(f"unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
     fn = _METHODS[name]
-    if name == "deep":
+    if name.startswith("deep"):
         _import_deep()
     if warmup:
         rng = np.random.default_rng(12345)
