@@ -123,7 +123,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         Output buffers ``(N, 1)`` uint8 / float32, written when given with that shape and dtype.
     winSize : (int, int)
         Window of the final Lucas-Kanade refinement (seeded by the deep estimate, kept only where it
-        moves the point at most 1 px). The deep search window is fixed: +-18 px per pyramid level.
+        moves the point at most 6 px and tracks back to within 1 px of where it started). The deep
+        search window is fixed: +-18 px per pyramid level.
     maxLevel : int
         Pyramid levels above the image, as in cv2 (0 = none); level L searches +-18 px at scale
         ``2**-L``, so 3 levels reach about +-144 px. Reduced while a level would be under 24 px.

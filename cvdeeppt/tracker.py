@@ -29,9 +29,9 @@ DEFAULTS = {
     "keep_initial": True,     # also search around the initial guess at every level below the top
     "klt_hypothesis": False,  # also search, at level 0, around where pyramidal Lucas-Kanade went
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
-    "refine_levels": 0,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
-    "refine_max_shift": 1.0,  # the refinement is kept only where it moves the point at most this far (px)
-    "refine_fb": 0.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
+    "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
+    "refine_max_shift": 6.0,  # the refinement is kept only where it moves the point at most this far (px)
+    "refine_fb": 1.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
     "chunk": 512,             # points per batched window gather (bounds memory)
     "cache_size": 4,          # images whose feature pyramids are kept (keyed by content hash)
     "min_level_size": 24,     # a pyramid level is built only while both sides are at least this
@@ -175,8 +175,8 @@ class DeepTracker:
 
         ``guess`` (N, 2) seeds the search (default: no motion). Points that are not finite or lie
         outside the image are returned unchanged with ``found`` False. ``win_size``, ``criteria`` and
-        ``min_eig_threshold`` drive the final Lucas-Kanade refinement (one pyramid level, seeded by
-        the deep estimate); with ``min_eigenvalues`` the result's ``min_eig`` holds its minimum
+        ``min_eig_threshold`` drive the final Lucas-Kanade refinement (seeded by the deep estimate,
+        see :data:`DEFAULTS`); with ``min_eigenvalues`` the result's ``min_eig`` holds its minimum
         eigenvalue measure as cv2 computes it.
         """
         h, w = prev_gray.shape

@@ -12,7 +12,7 @@ __all__ = ["WEIGHTS", "WeightsError", "load_pretrained", "weights_path"]
 
 # name -> (file in cvdeeppt/weights/, sha256 of that file). MODEL_CARD.md states the same values.
 WEIGHTS: dict[str, tuple[str, str]] = {
-    "deeppt": ("deeppt.pt", "aa8d62800474eceb50f434deeee6fdef6c72a31cc52567ebef47057061c12513"),
+    "deeppt": ("deeppt.pt", "31a4ba6efad10cc0a39b5151d77c4f3af5f26cabb68594a14026ac06fdc52b8f"),
 }
 
 
