@@ -12,7 +12,7 @@ __all__ = ["WEIGHTS", "WeightsError", "load_pretrained", "weights_path"]
 
 # name -> (file in cvdeeppt/weights/, sha256 of that file). MODEL_CARD.md states the same values.
 WEIGHTS: dict[str, tuple[str, str]] = {
-    "deeppt": ("deeppt.pt", "31a4ba6efad10cc0a39b5151d77c4f3af5f26cabb68594a14026ac06fdc52b8f"),
+    "deeppt": ("deeppt.pt", "920000bea5f5e1cfd4811ea4f23b83078eed348d049866d1c883653891715c89"),
 }
 
 
