@@ -154,7 +154,6 @@ def test_deep_runs_through_the_harness(tmp_path, chairs_root):
 
 
 @needs_deep
-@pytest.mark.slow
 def test_default_run_with_deep(tmp_path):
     out = tmp_path / "res"
     assert main(["--methods", "deep,klt_fb", "--points", "100", "--out", str(out), "--no-progress"]) == 0
