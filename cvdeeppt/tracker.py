@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from . import _opencv
 from .model import RADIUS, RECEPTIVE_FIELD, WINDOW, DeepPT, correlate, gather_windows, normalize, subpixel_peak
