@@ -9,6 +9,8 @@ Shapes: images ``(B, 1, H, W)`` float32 already normalised by :func:`normalize`;
 """
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -83,7 +85,7 @@ class FeatureTower(nn.Module):
                 layers += [fused, nn.ReLU(inplace=True)]
                 i += 3
             else:
-                layers.append(conv)
+                layers.append(copy.deepcopy(conv))
                 i += 1
         return nn.Sequential(*layers).eval()
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from . import _opencv
-from .model import RADIUS, RECEPTIVE_FIELD, WINDOW, DeepPT, correlate, gather_windows, normalize, subpixel_peak
+from .model import RADIUS, RECEPTIVE_FIELD, WINDOW, DeepPT, normalize, subpixel_peak
 from .weights import load_pretrained
 
 __all__ = ["DEFAULTS", "DeepTracker", "TrackResult"]
@@ -31,8 +31,11 @@ DEFAULTS = {
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_max_shift": 6.0,  # the refinement is kept only where it moves the point at most this far (px)
     "refine_fb": 1.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
+    "dense_pixels": 1 << 15,  # levels up to this many pixels are correlated densely with all points
+    "precision": "auto",      # "fp32", "bf16", or "auto": bf16 where the device computes it natively
     "chunk": 512,             # points per batched window gather (bounds memory)
-    "cache_size": 4,          # images whose feature pyramids are kept (keyed by content hash)
+    "tile_pixels": 1 << 19,   # the tower runs over strips of about this many output pixels (bounds memory)
+    "cache_size": 2,          # images whose feature pyramids are kept (keyed by content hash)
     "min_level_size": 24,     # a pyramid level is built only while both sides are at least this
 }
 
@@ -53,6 +56,57 @@ def _resolve_device(device) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(device)
+
+
+def _resolve_precision(precision: str, device: torch.device) -> torch.dtype:
+    if precision == "fp32":
+        return torch.float32
+    if precision == "bf16":
+        return torch.bfloat16
+    if precision != "auto":
+        raise ValueError(f"DeepTracker: precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
+    if device.type == "cuda":
+        native = torch.cuda.is_bf16_supported()
+    else:
+        native = device.type == "cpu" and torch.backends.mkldnn.is_available() and \
+            bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return torch.bfloat16 if native else torch.float32
+
+
+class _Tower:
+    """The inference form of the feature tower: batch norm folded, channels last, ``dtype``.
+
+    On CPUs with oneDNN each convolution and its ReLU run as one fused primitive (about 2x faster
+    in bf16); it is used only after it reproduced the plain module on a test input.
+    """
+
+    def __init__(self, tower, device: torch.device, dtype: torch.dtype) -> None:
+        self.seq = tower.fused().to(device, dtype, memory_format=torch.channels_last)
+        self.dtype = dtype
+        self.convs = [m for m in self.seq if isinstance(m, torch.nn.Conv2d)]
+        self.fused = device.type == "cpu" and torch.backends.mkldnn.is_available()
+        if self.fused:
+            x = torch.randn(1, 1, 24, 40, generator=torch.Generator().manual_seed(0)).to(device)
+            try:
+                with torch.inference_mode():
+                    ok = torch.allclose(self(x).float(), self._plain(x).float(), rtol=1e-2, atol=1e-2)
+            except (RuntimeError, AttributeError, TypeError):
+                ok = False
+            self.fused = ok
+
+    def _plain(self, x: torch.Tensor) -> torch.Tensor:
+        return self.seq(x.to(self.dtype).contiguous(memory_format=torch.channels_last))
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """``(1, 1, H, W)`` normalised float32 image -> ``(1, C, H - 18, W - 18)`` features (``dtype``)."""
+        if not self.fused:
+            return self._plain(x)
+        x = x.to(self.dtype).contiguous(memory_format=torch.channels_last)
+        conv = torch.ops.mkldnn._convolution_pointwise
+        for i, c in enumerate(self.convs):
+            act = "relu" if i < len(self.convs) - 1 else "none"
+            x = conv(x, c.weight, c.bias, [0, 0], [1, 1], [1, 1], 1, act, [], "")
+        return x
 
 
 class _Pyramid:
@@ -91,7 +145,8 @@ class DeepTracker:
         net = load_pretrained(model) if isinstance(model, str) else model
         net = net.eval()
         self.net: DeepPT = net.to(self.device)
-        self.tower = net.tower.fused().to(self.device)
+        self.dtype = _resolve_precision(self.options["precision"], self.device)
+        self.tower = _Tower(net.tower, self.device, self.dtype)
         self._cache: OrderedDict[str, _Pyramid] = OrderedDict()
         self._cache_lock = threading.Lock()
 
@@ -113,16 +168,25 @@ class DeepTracker:
 
     @torch.inference_mode()
     def features(self, pyr: _Pyramid, level: int) -> torch.Tensor:
-        """Feature map ``(C, h, w)`` of pyramid level ``level``, one vector per pixel of that level."""
+        """Feature map ``(h, w, C)`` (channels last) of pyramid level ``level``, one vector per pixel."""
         with pyr.lock:
             fmap = pyr.features.get(level)
             if fmap is None:
-                img = pyr.level(level)
-                padded = cv2.copyMakeBorder(img, HALF_RF, HALF_RF, HALF_RF, HALF_RF, cv2.BORDER_REFLECT_101)
-                x = torch.from_numpy(padded).to(self.device, torch.float32)[None, None]
-                fmap = self.tower(normalize(x))[0]
+                fmap = self._dense(pyr.level(level))
                 pyr.features[level] = fmap
         return fmap
+
+    def _dense(self, img: np.ndarray) -> torch.Tensor:
+        """The tower over a reflect-padded image, in strips of rows (valid convolutions: exact)."""
+        h, w = img.shape
+        padded = torch.from_numpy(
+            cv2.copyMakeBorder(img, HALF_RF, HALF_RF, HALF_RF, HALF_RF, cv2.BORDER_REFLECT_101))
+        out = torch.empty((h, w, self.net.config["out_channels"]), device=self.device, dtype=self.dtype)
+        rows = max(8, self.options["tile_pixels"] // w)
+        for r in range(0, h, rows):
+            strip = padded[r:r + rows + 2 * HALF_RF].to(self.device, torch.float32)
+            out[r:r + rows] = self.tower(normalize(strip)[None, None])[0].permute(1, 2, 0)
+        return out
 
     def max_level(self, shape: tuple[int, int], requested: int) -> int:
         """The deepest usable level: each level keeps both sides >= ``min_level_size``."""
@@ -136,22 +200,35 @@ class DeepTracker:
     # -- tracking --------------------------------------------------------------------------------
     @torch.inference_mode()
     def _match(self, prev_map, next_map, query, centre):
-        """Score maps of integer query pixels against windows around integer centres (level coords)."""
-        _, h, w = next_map.shape
+        """Score maps ``(n, 37, 37)`` of integer query pixels against windows around integer centres.
+
+        The same numbers as :func:`~cvdeeppt.model.gather_windows` + :func:`~cvdeeppt.model.correlate`
+        (-inf outside the map), without materialising ``(n, C, 37, 37)`` windows: small maps are
+        correlated densely with every query, large ones gathered row-major from the channels-last map.
+        """
+        h, w, c = next_map.shape
         q = torch.from_numpy(query).to(self.device)
-        c = torch.from_numpy(centre).to(self.device)
-        vec = prev_map[:, q[:, 1], q[:, 0]].T  # (n, C)
-        zeros = torch.zeros(len(q), dtype=torch.long, device=self.device)
-        windows, inside = gather_windows(next_map[None], zeros, c)
-        logits = correlate(vec, windows).masked_fill(~inside, float("-inf"))
-        return logits
+        ctr = torch.from_numpy(centre).to(self.device)
+        vec = prev_map[q[:, 1], q[:, 0]]  # (n, C)
+        offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
+        xs, ys = ctr[:, 0, None] + offsets, ctr[:, 1, None] + offsets  # (n, 37)
+        inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
+        idx = (ys.clamp(0, h - 1)[:, :, None] * w + xs.clamp(0, w - 1)[:, None, :]).flatten(1)  # (n, 37*37)
+        flat = next_map.view(h * w, c)
+        if h * w <= self.options["dense_pixels"]:
+            logits = (vec @ flat.T).gather(1, idx)
+        else:
+            windows = flat.index_select(0, idx.flatten()).view(len(q), WINDOW * WINDOW, c)
+            logits = torch.bmm(windows, vec[:, :, None])[:, :, 0]
+        logits = logits.float()
+        return logits.view(-1, WINDOW, WINDOW).masked_fill_(~inside, float("-inf"))
 
     def _search(self, prev_map, next_map, q, centre):
         """Match integer query pixels ``q`` (n, 2) in windows around ``centre`` (n, 2), one level.
 
         Returns the sub-pixel positions found (n, 2) float64 and the logits (n, 37, 37).
         """
-        _, lh, lw = next_map.shape
+        lh, lw, _ = next_map.shape
         c = np.rint(centre)
         c[:, 0] = np.clip(c[:, 0], -RADIUS, lw - 1 + RADIUS)
         c[:, 1] = np.clip(c[:, 1], -RADIUS, lh - 1 + RADIUS)
@@ -201,7 +278,7 @@ class DeepTracker:
         for level in range(top, -1, -1):
             s = 2.0 ** level
             prev_map, next_map = self.features(prev_pyr, level), self.features(next_pyr, level)
-            _, lh, lw = prev_map.shape
+            lh, lw, _ = prev_map.shape
             pl = p / s
             q = np.stack([np.clip(np.rint(pl[:, 0]), 0, lw - 1), np.clip(np.rint(pl[:, 1]), 0, lh - 1)], 1)
             # hypotheses: the estimate handed down by the coarser level, and the initial guess (so a
@@ -209,18 +286,20 @@ class DeepTracker:
             hyps = [flow] if level == top or not self.options["keep_initial"] else [flow, initial]
             if level == 0 and klt is not None:
                 hyps.append(klt)
-            best = None
-            for hyp in hyps:
-                new, logits = self._search(prev_map, next_map, q, q + hyp / s)
-                peak = logits.flatten(1).max(1).values
-                if best is None:
-                    best = (new, logits, peak)
-                else:
-                    better = (peak > best[2]).cpu().numpy()
-                    t = torch.from_numpy(better).to(peak.device)
-                    best = (np.where(better[:, None], new, best[0]),
-                            torch.where(t[:, None, None], logits, best[1]), torch.maximum(peak, best[2]))
-            new, logits, _ = best
+            new, logits = self._search(prev_map, next_map, q, q + hyps[0] / s)
+            peak = logits.flatten(1).max(1).values
+            for hyp in hyps[1:]:
+                # only where this window differs from the first one's (same centre: same result)
+                sub = np.flatnonzero((np.rint(q + hyp / s) != np.rint(q + hyps[0] / s)).any(1))
+                if len(sub) == 0:
+                    continue
+                new_h, logits_h = self._search(prev_map, next_map, q[sub], q[sub] + hyp[sub] / s)
+                peak_h = logits_h.flatten(1).max(1).values
+                better = (peak_h > peak[sub]).cpu().numpy()
+                win = torch.from_numpy(sub[better]).to(peak.device)
+                new[sub[better]] = new_h[better]
+                logits[win] = logits_h[torch.from_numpy(better).to(peak.device)]
+                peak[win] = peak_h[torch.from_numpy(better).to(peak.device)]
             # flow of the point itself: the query pixel's motion applied to the sub-pixel position
             flow = (new - q) * s
         prob = torch.softmax(logits.flatten(1), 1).view_as(logits)
@@ -281,5 +360,6 @@ class DeepTracker:
     def trackability(self, gray: np.ndarray) -> np.ndarray:
         """Detector-head probability that each pixel is tracked within 1 px: ``(H, W)`` float32."""
         fmap = self.features(self.pyramid(gray), 0)
-        logits = self.net.detector.dense(fmap[None])[0]
+        h, w, c = fmap.shape
+        logits = self.net.detector(fmap.view(h * w, c).float()).view(h, w)
         return torch.sigmoid(logits).cpu().numpy().astype(np.float32)

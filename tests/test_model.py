@@ -1,5 +1,6 @@
 """The network: shapes, batch-norm folding, and that dense inference equals the training patches."""
 import numpy as np
+import pytest
 import torch
 
 from cvdeeppt.model import (RADIUS, WINDOW, DeepPT, centre_on_peak, correlate, gather_windows, normalize,
@@ -38,13 +39,16 @@ def test_dense_features_equal_patch_features_on_interior_points():
     """Train as you infer: the tracker's dense map at a pixel is the tower applied to its 19x19 patch."""
     m = _model()
     img = textured_image(80, 96)
-    tracker = DeepTracker(m)
-    dense = tracker.features(tracker.pyramid(img), 0)
+    dense = {p: DeepTracker(m, precision=p).features(DeepTracker(m, precision=p).pyramid(img), 0)
+             for p in ("fp32", "bf16")}
     for x, y in [(20, 30), (50, 40), (75, 60)]:
         patch = torch.from_numpy(img[y - 9:y + 10, x - 9:x + 10]).float()[None, None]
         with torch.no_grad():
             vec = m.tower(normalize(patch))[0, :, 0, 0]
-        assert torch.allclose(dense[:, y, x], vec, atol=1e-3)
+        assert dense["fp32"].dtype == torch.float32 and dense["bf16"].dtype == torch.bfloat16
+        assert torch.allclose(dense["fp32"][y, x], vec, atol=1e-3)
+        # bf16 keeps about 3 significant digits per layer
+        assert (dense["bf16"][y, x].float() - vec).norm() < 0.03 * vec.norm()
 
 
 def test_gather_windows_and_correlate():
@@ -89,3 +93,34 @@ def test_heads_shapes():
     assert m.detector.dense(torch.randn(2, 64, 6, 9)).shape == (2, 6, 9)
     np.testing.assert_allclose(m.detector.dense(torch.ones(1, 64, 2, 2)).detach().numpy(),
                                m.detector(torch.ones(1, 64)).detach().numpy()[0], rtol=1e-5)
+
+
+@pytest.mark.parametrize("dense_pixels", [0, 1 << 20], ids=["gathered", "dense"])
+def test_tracker_matching_equals_training_correlation(dense_pixels):
+    """Inference scores (channels-last map, gathered or dense) are the training path's numbers."""
+    tracker = DeepTracker(_model(), precision="fp32", dense_pixels=dense_pixels)
+    g = torch.Generator().manual_seed(1)
+    prev_map, next_map = torch.randn(30, 40, 8, generator=g), torch.randn(30, 40, 8, generator=g)
+    query = np.array([[5, 7], [39, 29], [0, 0]])
+    centre = np.array([[20, 15], [-18, 3], [45, 35]])  # inside, half outside, mostly outside
+    logits = tracker._match(prev_map, next_map, query, centre)
+    win, inside = gather_windows(next_map.permute(2, 0, 1)[None], torch.zeros(3, dtype=torch.long),
+                                 torch.from_numpy(centre))
+    vec = prev_map[torch.from_numpy(query[:, 1]), torch.from_numpy(query[:, 0])]
+    ref = correlate(vec, win).masked_fill(~inside, float("-inf"))
+    assert torch.equal(torch.isinf(logits), torch.isinf(ref))
+    assert torch.allclose(logits[inside], ref[inside], atol=1e-5)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_inference_tower_equals_the_module(precision):
+    """The fused conv+ReLU path (where oneDNN has it) gives the plain module's features."""
+    m = _model()
+    tower = DeepTracker(m, precision=precision).tower
+    x = normalize(torch.from_numpy(textured_image(50, 70)).float()[None, None])
+    with torch.no_grad():
+        ref = m.tower(x)
+    tol = 1e-4 if precision == "fp32" else 0.03
+    for out in (tower(x), tower._plain(x)):
+        assert out.shape == ref.shape
+        assert (out.float() - ref).norm() <= tol * ref.norm()
