@@ -33,6 +33,8 @@ DEFAULTS = {
     "refine_fb": 1.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
     "dense_pixels": 1 << 15,  # levels up to this many pixels are correlated densely with all points
     "precision": "auto",      # "fp32", "bf16", or "auto": bf16 where the device computes it natively
+    "point_chunk": 8192,      # points carried through the pyramid together (bounds memory)
+    "feature_budget_mb": 2048,  # pairs whose feature pyramids exceed this are tracked in blocks on crops
     "chunk": 512,             # points per batched window gather (bounds memory)
     "tile_pixels": 1 << 19,   # the tower runs over strips of about this many output pixels (bounds memory)
     "cache_size": 2,          # images whose feature pyramids are kept (keyed by content hash)
@@ -166,6 +168,11 @@ class DeepTracker:
                 self._cache.move_to_end(key)
         return pyr
 
+    def clear_cache(self) -> None:
+        """Forget every cached pyramid and feature map (the next call computes them again)."""
+        with self._cache_lock:
+            self._cache.clear()
+
     @torch.inference_mode()
     def features(self, pyr: _Pyramid, level: int) -> torch.Tensor:
         """Feature map ``(h, w, C)`` (channels last) of pyramid level ``level``, one vector per pixel."""
@@ -269,12 +276,76 @@ class DeepTracker:
         if len(idx) == 0:
             return TrackResult(out, found, score, np.zeros(n, np.float32))
         p = pts[idx]
-        flow = np.zeros_like(p) if guess is None else guess[idx].astype(np.float64) - p
-        initial = flow.copy()
-        klt = self._klt_flow(prev_gray, next_gray, p, initial, max_level, win_size, criteria) \
+        initial = np.zeros_like(p) if guess is None else guess[idx].astype(np.float64) - p
+        top = self.max_level((h, w), max_level)
+        if self._pair_bytes(h, w) > self.options["feature_budget_mb"] * 2**20:
+            est, sc, on_border = self._deep_blocks(prev_gray, next_gray, p, initial, top, win_size, criteria)
+        else:
+            est, sc, on_border = self._deep(prev_gray, next_gray, p, initial, top, win_size, criteria)
+        min_eig = np.zeros(n, np.float32)
+        if self.options["refine"] or min_eigenvalues:
+            est, eig = self._refine(prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold,
+                                    min_eigenvalues)
+            min_eig[idx] = eig
+        inside = (est[:, 0] >= 0) & (est[:, 0] <= w - 1) & (est[:, 1] >= 0) & (est[:, 1] <= h - 1)
+        out[idx] = est.astype(np.float32)
+        score[idx] = sc
+        found[idx] = inside & ~on_border & (sc >= self.options["score_threshold"])
+        return TrackResult(out, found, score, min_eig)
+
+    def _pair_bytes(self, h: int, w: int) -> int:
+        """Bytes of the feature pyramids of two ``h x w`` images (the coarser levels add a third)."""
+        return int(2 * h * w * 4 / 3 * self.net.config["out_channels"] * self.dtype.itemsize)
+
+    def _deep(self, prev_gray, next_gray, p, initial, top, win_size, criteria):
+        """Deep-PT on whole images: estimates ``(n, 2)``, scores ``(n,)``, peak on the window border ``(n,)``."""
+        klt = self._klt_flow(prev_gray, next_gray, p, initial, top, win_size, criteria) \
             if self.options["klt_hypothesis"] else None
         prev_pyr, next_pyr = self.pyramid(prev_gray), self.pyramid(next_gray)
-        top = self.max_level((h, w), max_level)
+        est, sc, border = np.empty_like(p), np.empty(len(p), np.float32), np.empty(len(p), bool)
+        step = self.options["point_chunk"]
+        for a in range(0, len(p), step):
+            b = slice(a, a + step)
+            est[b], sc[b], border[b] = self._deep_chunk(prev_pyr, next_pyr, p[b], initial[b],
+                                                        None if klt is None else klt[b], top)
+        return est, sc, border
+
+    def _deep_blocks(self, prev_gray, next_gray, p, initial, top, win_size, criteria):
+        """:meth:`_deep` on crops around blocks of points, for pairs whose features would not fit.
+
+        Both images are cut to the same rectangle: the block's points and their initial guesses plus
+        the farthest the search reaches (every level's window, the receptive field, the Lucas-Kanade
+        window), its corner aligned to the top level so that the crop's pyramid is the pyramid's crop.
+        """
+        h, w = prev_gray.shape
+        reach = (RADIUS * (2 ** (top + 1) - 1) + HALF_RF * 2 ** top
+                 + max(win_size) * 2 ** self.options["refine_levels"])
+        align = 2 ** top
+        side = int(np.sqrt(self.options["feature_budget_mb"] * 2**20 / self._pair_bytes(1, 1)))
+        # at least ``reach`` wide, so a crop covers at most 9 blocks (a small budget is then exceeded)
+        block = max(reach, side - 2 * reach)
+        est, sc, border = np.empty_like(p), np.empty(len(p), np.float32), np.empty(len(p), bool)
+        cell = np.floor(p / block).astype(np.int64)
+        _, inverse = np.unique(cell[:, 1] * (w // block + 1) + cell[:, 0], return_inverse=True)
+        inverse = inverse.ravel()
+        for k in range(inverse.max() + 1):
+            sel = np.flatnonzero(inverse == k)
+            ends = np.concatenate([p[sel], p[sel] + initial[sel]])
+            lo = np.floor(ends.min(0) - reach).astype(np.int64) // align * align
+            hi = np.ceil(ends.max(0) + reach).astype(np.int64)
+            x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+            x1, y1 = min(int(hi[0]), w), min(int(hi[1]), h)
+            off = np.array([x0, y0], np.float64)
+            crop_top = self.max_level((y1 - y0, x1 - x0), top)
+            e, s, b = self._deep(prev_gray[y0:y1, x0:x1], next_gray[y0:y1, x0:x1], p[sel] - off, initial[sel],
+                                 crop_top, win_size, criteria)
+            est[sel], sc[sel], border[sel] = e + off, s, b
+        return est, sc, border
+
+    @torch.inference_mode()
+    def _deep_chunk(self, prev_pyr, next_pyr, p, initial, klt, top):
+        """Coarse-to-fine search of one chunk of points, and its tracking scores."""
+        flow = initial.copy()
         for level in range(top, -1, -1):
             s = 2.0 ** level
             prev_map, next_map = self.features(prev_pyr, level), self.features(next_pyr, level)
@@ -309,16 +380,7 @@ class DeepTracker:
         _, peak_xy = subpixel_peak(logits)
         peak_xy = peak_xy.cpu().numpy()
         on_border = (peak_xy == 0).any(1) | (peak_xy == WINDOW - 1).any(1)
-        min_eig = np.zeros(n, np.float32)
-        if self.options["refine"] or min_eigenvalues:
-            est, eig = self._refine(prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold,
-                                    min_eigenvalues)
-            min_eig[idx] = eig
-        inside = (est[:, 0] >= 0) & (est[:, 0] <= w - 1) & (est[:, 1] >= 0) & (est[:, 1] <= h - 1)
-        out[idx] = est.astype(np.float32)
-        score[idx] = sc
-        found[idx] = inside & ~on_border & (sc >= self.options["score_threshold"])
-        return TrackResult(out, found, score, min_eig)
+        return est, sc, on_border
 
     def _klt_flow(self, prev_gray, next_gray, p, initial, max_level, win_size, criteria):
         """Pyramidal Lucas-Kanade flow from the initial guess (the initial guess where it fails)."""
@@ -358,8 +420,26 @@ class DeepTracker:
     # -- detection -------------------------------------------------------------------------------
     @torch.inference_mode()
     def trackability(self, gray: np.ndarray) -> np.ndarray:
-        """Detector-head probability that each pixel is tracked within 1 px: ``(H, W)`` float32."""
-        fmap = self.features(self.pyramid(gray), 0)
+        """Detector-head probability that each pixel is tracked within 1 px: ``(H, W)`` float32.
+
+        The features are cached for the tracking call that usually follows, unless the image is too
+        large for the feature budget: then the tower and the head run strip by strip.
+        """
+        h, w = gray.shape
+        if self._pair_bytes(h, w) / 2 <= self.options["feature_budget_mb"] * 2**20:
+            return self._detect(self.features(self.pyramid(gray), 0))
+        out = np.empty((h, w), np.float32)
+        rows = max(8, self.options["tile_pixels"] // w)
+        for r in range(0, h, rows):
+            r0, r1 = max(r - HALF_RF, 0), min(r + rows + HALF_RF, h)
+            # HALF_RF rows of context on either side: the rows kept never see the strip's own padding
+            fmap = self._dense(gray[r0:r1])
+            out[r:r + rows] = self._detect(fmap)[r - r0:r - r0 + rows]
+        return out
+
+    def _detect(self, fmap: torch.Tensor) -> np.ndarray:
         h, w, c = fmap.shape
-        logits = self.net.detector(fmap.view(h * w, c).float()).view(h, w)
-        return torch.sigmoid(logits).cpu().numpy().astype(np.float32)
+        flat = fmap.view(h * w, c)
+        step = self.options["tile_pixels"]
+        logits = torch.cat([self.net.detector(flat[a:a + step].float()) for a in range(0, h * w, step)])
+        return torch.sigmoid(logits).view(h, w).cpu().numpy().astype(np.float32)
