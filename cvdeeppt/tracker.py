@@ -33,9 +33,9 @@ DEFAULTS = {
     "refine_fb": 1.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
     "dense_pixels": 1 << 15,  # levels up to this many pixels are correlated densely with all points
     "precision": "auto",      # "fp32", "bf16", or "auto": bf16 where the device computes it natively
-    "point_chunk": 8192,      # points carried through the pyramid together (bounds memory)
+    "point_chunk": 4096,      # points carried through the pyramid together (bounds memory)
     "feature_budget_mb": 2048,  # pairs whose feature pyramids exceed this are tracked in blocks on crops
-    "chunk": 512,             # points per batched window gather (bounds memory)
+    "chunk": 128,             # points per window gather (small enough to stay in cache: fastest)
     "tile_pixels": 1 << 19,   # the tower runs over strips of about this many output pixels (bounds memory)
     "cache_size": 2,          # images whose feature pyramids are kept (keyed by content hash)
     "min_level_size": 24,     # a pyramid level is built only while both sides are at least this
@@ -218,17 +218,26 @@ class DeepTracker:
         ctr = torch.from_numpy(centre).to(self.device)
         vec = prev_map[q[:, 1], q[:, 0]]  # (n, C)
         offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
-        xs, ys = ctr[:, 0, None] + offsets, ctr[:, 1, None] + offsets  # (n, 37)
-        inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
-        idx = (ys.clamp(0, h - 1)[:, :, None] * w + xs.clamp(0, w - 1)[:, None, :]).flatten(1)  # (n, 37*37)
+        # row-major pixel index of every window position: centre + a fixed offset grid, except for
+        # windows that leave the map, whose positions are clamped to it (and masked below)
+        idx = (ctr[:, 1] * w + ctr[:, 0])[:, None] + (offsets[:, None] * w + offsets[None, :]).flatten()
+        cx, cy = ctr[:, 0], ctr[:, 1]
+        edge = torch.nonzero((cx < RADIUS) | (cx >= w - RADIUS) | (cy < RADIUS) | (cy >= h - RADIUS))[:, 0]
+        inside = None
+        if len(edge):
+            xs, ys = cx[edge, None] + offsets, cy[edge, None] + offsets  # (e, 37)
+            inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
+            idx[edge] = (ys.clamp(0, h - 1)[:, :, None] * w + xs.clamp(0, w - 1)[:, None, :]).flatten(1)
         flat = next_map.view(h * w, c)
         if h * w <= self.options["dense_pixels"]:
             logits = (vec @ flat.T).gather(1, idx)
         else:
             windows = flat.index_select(0, idx.flatten()).view(len(q), WINDOW * WINDOW, c)
             logits = torch.bmm(windows, vec[:, :, None])[:, :, 0]
-        logits = logits.float()
-        return logits.view(-1, WINDOW, WINDOW).masked_fill_(~inside, float("-inf"))
+        logits = logits.float().view(-1, WINDOW, WINDOW)
+        if inside is not None:
+            logits[edge] = logits[edge].masked_fill_(~inside, float("-inf"))
+        return logits
 
     def _search(self, prev_map, next_map, q, centre):
         """Match integer query pixels ``q`` (n, 2) in windows around ``centre`` (n, 2), one level.
