@@ -1,0 +1,306 @@
+"""``python -m compare.speed``: Deep-PT against forward-backward KLT and DIS, timed side by side.
+
+Every number comes from one run on this machine: the methods are called in turn on the same
+frames, so a busy moment slows them all; the ratios are what to read. Prints, and writes to
+``--out`` (``speed.json``, ``speed.md``):
+
+1. per call on a 1242x375 sequence with 1000 points, in video mode (each call's ``prev`` is the
+   last call's ``next``: Deep-PT reuses that frame's cached features) and cold (nothing cached),
+   with the ratio to KLT-FB and points per second;
+2. where Deep-PT's cold call spends its time, per precision (``fp32`` and the default ``auto``);
+3. video-mode cost against the number of points (100 to 10 000) and the image size
+   (320x240 to 1920x1080), with the growth exponent (1 = linear);
+4. the peak resident memory of a fresh process tracking 10 000 points on a 1920x1080 pair.
+
+Frames are rendered (``compare.datasets.synthetic``: a KITTI-like street scene, zoomed a little
+more each frame); ``--kitti ROOT`` takes the first KITTI pair's left image instead.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .datasets.synthetic import render_kitti_pair
+from .methods import LK_PARAMS, MethodUnavailable, get_method
+
+__all__ = ["main", "make_frames", "make_points"]
+
+SIZES = ((320, 240), (640, 480), (1242, 375), (1280, 720), (1920, 1080))
+POINTS = (100, 300, 1000, 3000, 10000)
+HEADLINE = ((1242, 375), 1000)
+MEMORY_CASE = ((1920, 1080), 10000)
+MEMORY_TARGET_MB = 1500
+TARGETS = {"video": 3.0, "cold": 6.0}  # issue 5: at most this many times KLT-FB
+METHODS = ("deep", "klt_fb", "dis")
+
+
+def make_frames(size, n_frames: int, seed: int = 0, base: Optional[np.ndarray] = None) -> List[np.ndarray]:
+    """``n_frames`` gray ``(H, W)`` uint8 frames of ``size`` ``(W, H)``, each zoomed 1 % more than the last.
+
+    ``base`` (a gray image) is resized to ``size``; by default a KITTI-like street scene is rendered.
+    """
+    w, h = size
+    if base is None:  # rendered at most at KITTI's size (rendering is memory-hungry), then resized
+        img, _, _, _, _ = render_kitti_pair(np.random.default_rng(seed), size=(min(w, 1242), min(h, 375)))
+        base = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    base = cv2.resize(base, (w, h), interpolation=cv2.INTER_AREA if w * h < base.size else cv2.INTER_LINEAR)
+    frames = []
+    for k in range(n_frames):
+        m = cv2.getRotationMatrix2D((w / 2, h / 2), 0.0, 1.0 + 0.01 * k)
+        m[:, 2] += (0.5 * k, 0.25 * k)
+        frames.append(cv2.warpAffine(base, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
+    return frames
+
+
+def make_points(gray: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """``(n, 1, 2)`` float32: Shi-Tomasi corners first, topped up with uniform random points."""
+    pts = cv2.goodFeaturesToTrack(gray, n, 0.001, 3)
+    pts = np.zeros((0, 1, 2), np.float32) if pts is None else pts
+    if len(pts) < n:
+        h, w = gray.shape
+        rng = np.random.default_rng(seed)
+        extra = rng.uniform((8, 8), (w - 9, h - 9), (n - len(pts), 2)).astype(np.float32)
+        pts = np.concatenate([pts, extra[:, None]])
+    return np.ascontiguousarray(pts[:n], np.float32)
+
+
+def _clear_deep_cache() -> None:
+    from cvdeeppt.api import get_tracker
+
+    get_tracker().clear_cache()
+
+
+def _time_sequence(methods: Dict[str, Callable], frames, pts, bar, cold: bool) -> Dict[str, float]:
+    """Median seconds per call over consecutive frame pairs, the methods interleaved.
+
+    Video mode drops each method's first call (it fills the cache); cold clears Deep-PT's cache
+    before every call.
+    """
+    times: Dict[str, list] = {m: [] for m in methods}
+    for i in range(1, len(frames)):
+        for name, fn in methods.items():
+            if cold and name == "deep":
+                _clear_deep_cache()
+            _, _, dt = fn(frames[i - 1], frames[i], pts)
+            if cold or i > 1:
+                times[name].append(dt)
+            bar.update(1)
+    return {m: float(np.median(t)) for m, t in times.items()}
+
+
+def _profile(frames, pts, precisions=("fp32", "auto")) -> Dict[str, Dict[str, float]]:
+    """Seconds of Deep-PT's stages on the first pair (cold), per precision."""
+    from cvdeeppt import DeepTracker
+
+    out = {}
+    a, b = frames[0], frames[1]
+    p = pts.reshape(-1, 2)
+    kw = dict(max_level=LK_PARAMS["maxLevel"], win_size=LK_PARAMS["winSize"], criteria=LK_PARAMS["criteria"])
+    for prec in precisions:
+        tr = DeepTracker("deeppt", precision=prec)
+        tr.track(a, b, p[:16], **kw)  # one-off set-up
+        tr.clear_cache()
+        row = {"dtype": str(tr.dtype).replace("torch.", "")}
+        levels = range(tr.max_level(a.shape, LK_PARAMS["maxLevel"]) + 1)
+        for name, img in (("tower_prev", a), ("tower_next", b)):
+            t0 = time.perf_counter()
+            pyr = tr.pyramid(img)
+            for level in levels:
+                tr.features(pyr, level)
+            row[name] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        tr.track(a, b, p, **kw)
+        row["match_score_refine"] = time.perf_counter() - t0
+        row["total"] = row["tower_prev"] + row["tower_next"] + row["match_score_refine"]
+        out[prec] = row
+    return out
+
+
+def _memory_child(size, n: int, precision: str) -> None:
+    """Run in a fresh process: peak RSS (MB) before and after one cold Deep-PT call; prints JSON."""
+    from cvdeeppt import DeepTracker
+
+    tracker = DeepTracker("deeppt", precision=precision)
+    frames = make_frames(size, 2)
+    pts = make_points(frames[0], n).reshape(-1, 2)
+    tracker.track(frames[0][:64, :64], frames[1][:64, :64], pts[:4] % 60)  # one-off set-up
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t0 = time.perf_counter()
+    tracker.track(frames[0], frames[1], pts, max_level=LK_PARAMS["maxLevel"], win_size=LK_PARAMS["winSize"],
+                  criteria=LK_PARAMS["criteria"])
+    seconds = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"baseline_mb": before, "peak_mb": peak, "seconds": seconds,
+                      "dtype": str(tracker.dtype).replace("torch.", "")}))
+
+
+def _memory(size, n: int, precision: str) -> Dict[str, float]:
+    cmd = [sys.executable, "-m", "compare.speed", "--memory-child", f"{size[0]}x{size[1]}", str(n), precision]
+    r = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=900)
+    if r.returncode != 0:
+        raise RuntimeError(f"memory run failed ({r.returncode}): {r.stderr.strip()[-500:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _exponent(xs: Sequence[float], ts: Sequence[float]) -> float:
+    """Least-squares slope of log(time) against log(x): 1 is linear, below 1 better than linear."""
+    lx, lt = np.log(np.asarray(xs, float)), np.log(np.asarray(ts, float))
+    return float(np.polyfit(lx, lt, 1)[0])
+
+
+def _fmt_ms(s: float) -> str:
+    return f"{1000 * s:.1f}"
+
+
+def _table(header: Sequence[str], rows: List[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m compare.speed",
+                                description="Time Deep-PT against forward-backward KLT and DIS, side by side.")
+    p.add_argument("--repeats", type=int, default=5, metavar="K",
+                   help="timed calls per case (median; default 5)")
+    p.add_argument("--kitti", metavar="ROOT", help="use the first left image of a KITTI 2015 training folder")
+    p.add_argument("--quick", action="store_true",
+                   help="two sizes and point counts, 1 repeat, no fp32 profile, no memory run (a smoke test)")
+    p.add_argument("--no-memory", action="store_true", help="skip the peak-memory run")
+    p.add_argument("--out", default="compare_results/speed", metavar="DIR", help="where speed.json/.md go")
+    p.add_argument("--memory-child", nargs=3, metavar=("WxH", "N", "PRECISION"), help=argparse.SUPPRESS)
+    return p
+
+
+def _base_image(kitti: Optional[str]) -> Optional[np.ndarray]:
+    if not kitti:
+        return None
+    paths = sorted(Path(kitti).glob("**/image_2/*_10.png"))
+    if not paths:
+        raise SystemExit(f"--kitti: no image_2/*_10.png under {kitti}")
+    return cv2.imread(str(paths[0]), cv2.IMREAD_GRAYSCALE)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.memory_child:
+        w, h = (int(v) for v in args.memory_child[0].split("x"))
+        _memory_child((w, h), int(args.memory_child[1]), args.memory_child[2])
+        return 0
+    if args.repeats < 1:
+        print("--repeats must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        methods = {m: get_method(m) for m in METHODS}
+    except MethodUnavailable as e:
+        print(f"cannot time Deep-PT: {e}", file=sys.stderr)
+        return 1
+    import torch
+
+    repeats = 1 if args.quick else args.repeats
+    sizes = SIZES[:2] if args.quick else SIZES
+    counts = POINTS[:2] if args.quick else POINTS
+    base = _base_image(args.kitti)
+    machine = {"cpu": platform.processor() or platform.machine(), "cores": _cores(),
+               "torch_threads": torch.get_num_threads(), "cv2_threads": cv2.getNumThreads(),
+               "torch": torch.__version__, "opencv": cv2.__version__, "python": platform.python_version()}
+    n_calls = len(methods) * (2 * repeats + 1 + (len(sizes) + len(counts)) * (repeats + 1))
+    result: Dict[str, object] = {"machine": machine, "repeats": repeats,
+                                 "lk_params": {k: list(v) if isinstance(v, tuple) else v
+                                               for k, v in LK_PARAMS.items()}}
+    with tqdm(total=n_calls, unit="call", leave=False, file=sys.stderr) as bar:
+        size, n = HEADLINE
+        frames = make_frames(size, repeats + 2, base=base)
+        pts = make_points(frames[0], n)
+        head = {"video": _time_sequence(methods, frames, pts, bar, cold=False),
+                "cold": _time_sequence(methods, frames[:repeats + 1], pts, bar, cold=True)}
+        result["headline"] = {"size": size, "points": n, **head}
+        result["profile"] = _profile(frames, pts, ("auto",) if args.quick else ("fp32", "auto"))
+        by_points = {}
+        for k in counts:
+            by_points[k] = _time_sequence(methods, frames, make_points(frames[0], k), bar, cold=False)
+        result["by_points"] = by_points
+        by_size = {}
+        for s in sizes:
+            f = make_frames(s, repeats + 2, base=base)
+            by_size[f"{s[0]}x{s[1]}"] = _time_sequence(methods, f, make_points(f[0], n), bar, cold=False)
+        result["by_size"] = by_size
+    if not (args.quick or args.no_memory):
+        result["memory"] = {"size": MEMORY_CASE[0], "points": MEMORY_CASE[1],
+                            "runs": {p: _memory(*MEMORY_CASE, p) for p in ("auto", "fp32")}}
+    text = report(result, sizes, counts)
+    print(text)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "speed.json").write_text(json.dumps(result, indent=2, default=str))
+    (out / "speed.md").write_text(text + "\n")
+    print(f"\nwritten: {out / 'speed.md'}, {out / 'speed.json'}")
+    return 0
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def report(result: dict, sizes, counts) -> str:
+    """The markdown tables of a run's ``result``."""
+    m = result["machine"]
+    parts = [f"Machine: {m['cpu']}, {m['cores']} cores; torch {m['torch']} ({m['torch_threads']} threads), "
+             f"OpenCV {m['opencv']} ({m['cv2_threads']} threads). Median of {result['repeats']} calls."]
+    h = result["headline"]
+    rows = []
+    for mode in ("video", "cold"):
+        ref = h[mode]["klt_fb"]
+        for name in METHODS:
+            t = h[mode][name]
+            rows.append([mode, name, _fmt_ms(t), f"{t / ref:.1f}", f"{h['points'] / t:,.0f}"])
+    parts.append(f"\n### Per call: {h['size'][0]}x{h['size'][1]}, {h['points']} points\n\n"
+                 + _table(["mode", "method", "ms / call", "x KLT-FB", "points / s"], rows))
+    verdict = [f"{mode}: deep is {h[mode]['deep'] / h[mode]['klt_fb']:.1f}x KLT-FB (target <= {t:.0f}x, "
+               f"{'met' if h[mode]['deep'] <= t * h[mode]['klt_fb'] else 'not met'})" for mode, t in TARGETS.items()]
+    parts.append("\n" + "; ".join(verdict) + ".")
+    prof = result["profile"]
+    rows = [[stage] + [_fmt_ms(prof[p][stage]) for p in prof]
+            for stage in ("tower_prev", "tower_next", "match_score_refine", "total")]
+    parts.append("\n### Deep-PT cold call, by stage (ms)\n\n"
+                 + _table(["stage"] + [f"{p} ({prof[p]['dtype']})" for p in prof], rows))
+    for key, title, xs, label in (("by_points", "points", counts, "points"),
+                                  ("by_size", "image size", [f"{w}x{hh}" for w, hh in sizes], "size")):
+        data = result[key]
+        keys = list(data)
+        rows = [[str(k)] + [_fmt_ms(data[k][name]) for name in METHODS]
+                + [f"{data[k]['deep'] / data[k]['klt_fb']:.1f}"] for k in keys]
+        x = list(counts) if key == "by_points" else [w * hh for w, hh in sizes]
+        exps = {name: _exponent(x, [data[k][name] for k in keys]) for name in METHODS}
+        rows.append(["growth exponent"] + [f"{exps[name]:.2f}" for name in METHODS] + [""])
+        parts.append(f"\n### Video mode against {title} (ms / call)\n\n"
+                     + _table([label] + list(METHODS) + ["deep / KLT-FB"], rows))
+    if "memory" in result:
+        mem = result["memory"]
+        rows = [[f"{p} ({r['dtype']})", f"{r['peak_mb']:.0f}", f"{r['peak_mb'] - r['baseline_mb']:.0f}",
+                 f"{r['seconds']:.2f}", "met" if r["peak_mb"] < MEMORY_TARGET_MB else "not met"]
+                for p, r in mem["runs"].items()]
+        parts.append(f"\n### Peak memory: {mem['size'][0]}x{mem['size'][1]} pair, {mem['points']:,} points, one cold "
+                     "call in a fresh process\n\n"
+                     + _table(["precision", "peak RSS (MB)", "above the loaded library (MB)", "seconds",
+                               f"< {MEMORY_TARGET_MB} MB"], rows))
+    return "\n".join(parts)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
