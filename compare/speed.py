@@ -128,6 +128,20 @@ def _profile(frames, pts, precisions=("fp32", "auto")) -> Dict[str, Dict[str, fl
     return out
 
 
+def _peak_rss_mb() -> float:
+    """This process's peak resident set (VmHWM: it starts afresh at exec, unlike ru_maxrss, which a
+    child inherits from a large parent on Linux)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    scale = 1 if sys.platform == "darwin" else 1024  # bytes on macOS, KiB elsewhere
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale / 2**20
+
+
 def _memory_child(size, n: int, precision: str) -> None:
     """Run in a fresh process: peak RSS (MB) before and after one cold Deep-PT call; prints JSON."""
     from cvdeeppt import DeepTracker
@@ -136,12 +150,12 @@ def _memory_child(size, n: int, precision: str) -> None:
     frames = make_frames(size, 2)
     pts = make_points(frames[0], n).reshape(-1, 2)
     tracker.track(frames[0][:64, :64], frames[1][:64, :64], pts[:4] % 60)  # one-off set-up
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    before = _peak_rss_mb()
     t0 = time.perf_counter()
     tracker.track(frames[0], frames[1], pts, max_level=LK_PARAMS["maxLevel"], win_size=LK_PARAMS["winSize"],
                   criteria=LK_PARAMS["criteria"])
     seconds = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = _peak_rss_mb()
     print(json.dumps({"baseline_mb": before, "peak_mb": peak, "seconds": seconds,
                       "dtype": str(tracker.dtype).replace("torch.", "")}))
 
