@@ -3,6 +3,7 @@ blocks for pairs too large for the feature budget, strip-wise detection."""
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from cvdeeppt import DeepTracker
 from tests.conftest import textured_image
@@ -53,3 +54,15 @@ def test_strip_wise_detection_equals_whole_image():
     ref = DeepTracker().trackability(img)
     out = DeepTracker(feature_budget_mb=0.01, tile_pixels=2000).trackability(img)
     np.testing.assert_allclose(out, ref, atol=1e-5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("precision", ["fp32", "auto"])
+def test_cuda_matches_cpu(pair, points, precision):
+    """The same code path on a GPU: positions within 0.05 px of the CPU's for 99 % of the points
+    (fp32; 0.1 px with each device's own default precision), status equal for 98 %."""
+    cpu = _track(DeepTracker(precision=precision), pair, points)
+    gpu = _track(DeepTracker(device="cuda", precision=precision), pair, points)
+    d = np.abs(gpu.points - cpu.points).max(1)
+    assert np.quantile(d, 0.99) <= (0.05 if precision == "fp32" else 0.1)
+    assert (gpu.found == cpu.found).mean() >= 0.98
