@@ -29,6 +29,8 @@ DEFAULTS = {
     "klt_hypothesis": False,  # also search, at level 0, around where pyramidal Lucas-Kanade went
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
+    "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
+                              # weights of this sigma, px), so a change of gain or bias does not bias it
     "refine_max_shift": 6.0,  # the refinement is kept only where it moves the point at most this far (px)
     "refine_fb": 1.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
     "dense_pixels": 1 << 15,  # levels up to this many pixels are correlated densely with all points
@@ -58,6 +60,19 @@ def _resolve_device(device) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(device)
+
+
+def _local_norm(gray: np.ndarray, sigma: float) -> np.ndarray:
+    """``gray`` with local mean 0 and contrast 1 (Gaussian window ``sigma``), as uint8 ``128 + 40 z``.
+
+    Invariant to ``a * gray + b`` (a > 0) up to rounding; contrast is floored at 2 grey levels so flat
+    regions are not blown up into noise.
+    """
+    g = gray.astype(np.float32)
+    mean = cv2.GaussianBlur(g, (0, 0), sigma)
+    var = cv2.GaussianBlur(g * g, (0, 0), sigma) - mean * mean
+    z = (g - mean) / np.sqrt(np.maximum(var, 4.0))
+    return np.clip(128 + 40 * z, 0, 255).astype(np.uint8)
 
 
 def _resolve_precision(precision: str, device: torch.device) -> torch.dtype:
@@ -117,7 +132,15 @@ class _Pyramid:
     def __init__(self, gray: np.ndarray) -> None:
         self.levels = [gray]
         self.features: dict[int, torch.Tensor] = {}
+        self.normalized: dict[float, np.ndarray] = {}
         self.lock = threading.Lock()
+
+    def normalize(self, sigma: float) -> np.ndarray:
+        """Level 0 under :func:`_local_norm` (computed once per sigma)."""
+        with self.lock:
+            if sigma not in self.normalized:
+                self.normalized[sigma] = _local_norm(self.levels[0], sigma)
+            return self.normalized[sigma]
 
     def level(self, i: int) -> np.ndarray:
         while len(self.levels) <= i:
@@ -405,14 +428,23 @@ class DeepTracker:
     def _refine(self, prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold, min_eigenvalues):
         """Lucas-Kanade seeded by the deep estimate, kept only where it agrees with it."""
         o = self.options
-        flags = cv2.OPTFLOW_USE_INITIAL_FLOW | (cv2.OPTFLOW_LK_GET_MIN_EIGENVALS if min_eigenvalues else 0)
         p32 = p.astype(np.float32).reshape(-1, 1, 2)
-        lk, st, err = _opencv.calcOpticalFlowPyrLK(
-            prev_gray, next_gray, p32, est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size),
-            maxLevel=o["refine_levels"], criteria=criteria, flags=flags, minEigThreshold=min_eig_threshold)
-        eig = err.ravel().astype(np.float32) if min_eigenvalues else np.zeros(len(p), np.float32)
+        eig = np.zeros(len(p), np.float32)
+        if min_eigenvalues:  # cv2's measure, on the images as given
+            _, _, err = _opencv.calcOpticalFlowPyrLK(
+                prev_gray, next_gray, p32, est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size),
+                maxLevel=0, criteria=(cv2.TERM_CRITERIA_COUNT, 1, 0), minEigThreshold=min_eig_threshold,
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW | cv2.OPTFLOW_LK_GET_MIN_EIGENVALS)
+            eig = err.ravel().astype(np.float32)
         if not o["refine"]:
             return est, eig
+        if o["refine_norm"] > 0:
+            prev_gray = self.pyramid(prev_gray).normalize(o["refine_norm"])
+            next_gray = self.pyramid(next_gray).normalize(o["refine_norm"])
+        lk, st, _ = _opencv.calcOpticalFlowPyrLK(
+            prev_gray, next_gray, p32, est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size),
+            maxLevel=o["refine_levels"], criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+            minEigThreshold=min_eig_threshold)
         lk = lk.reshape(-1, 2).astype(np.float64)
         keep = (st.ravel() > 0) & np.isfinite(lk).all(1)
         keep &= np.linalg.norm(lk - est, axis=1) <= o["refine_max_shift"]

@@ -50,9 +50,7 @@ def _errors(case):
     return e_deep, e_klt, st.ravel().astype(bool)
 
 
-@pytest.mark.parametrize("case", [
-    pytest.param(c, marks=pytest.mark.xfail(strict=True, reason="measured median 0.468 px, target < 0.3 px"))
-    if c == "brightness" else c for c in CASES])
+@pytest.mark.parametrize("case", CASES)
 def test_median_error_under_0_3_px(case):
     e_deep, _, status = _errors(case)
     assert np.median(e_deep) < 0.3, f"{case}: median {np.median(e_deep):.3f} px"

@@ -29,9 +29,10 @@ DATASETS = ["kitti2015_occ", "sintel_clean", "sintel_final"]
 
 
 def _xfail(reasons):
-    """Parametrise over DATASETS, each an expected failure with its measured gap (not met yet)."""
+    """Parametrise over DATASETS; those in ``reasons`` are expected failures with their measured gap."""
     return pytest.mark.parametrize("name", [
-        pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=reasons[n])) for n in DATASETS])
+        pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=reasons[n])) if n in reasons else n
+        for n in DATASETS])
 
 
 def _acc(results, name):
@@ -39,9 +40,9 @@ def _acc(results, name):
 
 
 @_xfail({
-    "kitti2015_occ": "measured deep 67.0/74.2 % vs KLT-FB 65.1/69.2 % at 1/3 px, target KLT-FB + 10",
-    "sintel_clean": "measured deep 69.3/75.0 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
-    "sintel_final": "measured deep 69.0/81.6 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    "kitti2015_occ": "measured deep 74.2/77.6 % vs KLT-FB 65.1/69.2 % at 1/3 px, target KLT-FB + 10",
+    "sintel_clean": "measured deep 70.9/74.9 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    "sintel_final": "measured deep 71.7/81.2 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, name):
     a = _acc(results, name)
@@ -49,9 +50,8 @@ def test_beats_forward_backward_klt_by_10_points(results, name):
 
 
 @_xfail({
-    "kitti2015_occ": "measured deep 67.0/71.6/74.2 % vs DIS 68.3/72.8/75.0 % at 1/2/3 px, target above DIS",
-    "sintel_clean": "measured deep 69.3/73.2/75.0 % vs DIS 71.8/76.6/78.9 % at 1/2/3 px, target above DIS",
-    "sintel_final": "measured deep 69.0/77.8/81.6 % vs DIS 71.8/81.5/86.0 % at 1/2/3 px, target above DIS",
+    "sintel_clean": "measured deep 70.9/73.8/74.9 % vs DIS 71.8/76.6/78.9 % at 1/2/3 px, target above DIS",
+    "sintel_final": "measured deep 71.7/77.9/81.2 % vs DIS 71.8/81.5/86.0 % at 1/2/3 px, target above DIS",
 })
 def test_beats_dis(results, name):
     a = _acc(results, name)
@@ -59,9 +59,9 @@ def test_beats_dis(results, name):
 
 
 @_xfail({
-    "kitti2015_occ": "measured 87.5 % of status-1 points within 3 px, target 95 %",
-    "sintel_clean": "measured 92.3 % of status-1 points within 3 px, target 95 %",
-    "sintel_final": "measured 89.5 % of status-1 points within 3 px, target 95 %",
+    "kitti2015_occ": "measured 90.4 % of status-1 points within 3 px, target 95 %",
+    "sintel_clean": "measured 92.6 % of status-1 points within 3 px, target 95 %",
+    "sintel_final": "measured 88.9 % of status-1 points within 3 px, target 95 %",
 })
 def test_kept_points_are_right(results, name):
     m = results[name]["deep"]
