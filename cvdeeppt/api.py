@@ -11,7 +11,10 @@ from .tracker import DeepTracker
 __all__ = ["InputError", "calcOpticalFlowDeep", "get_tracker", "goodFeaturesToTrackDeep"]
 
 _DEFAULT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
-_MAX_LEVEL_LIMIT = 16
+_INT_MAX = 2 ** 31 - 1     # cv2 takes these arguments as C ints
+_MAX_LEVEL_LIMIT = _INT_MAX  # any maxLevel cv2 can take; the levels built stop at 24 px anyway
+_LEVELS_CAP = 31           # no image has more halvings than this: larger maxLevel values mean the same
+_MAX_WIN = 1024            # winSize sides; cv2 allocates a border of this size around the whole image
 
 
 class InputError(TypeError, ValueError):
@@ -27,7 +30,14 @@ _trackers_lock = threading.Lock()
 
 
 def get_tracker(model="deeppt", device=None) -> DeepTracker:
-    """The shared :class:`~cvdeeppt.tracker.DeepTracker` for ``(model, device)`` (built once)."""
+    """The shared :class:`~cvdeeppt.tracker.DeepTracker` for ``(model, device)`` (built once).
+
+    Raises
+    ------
+    InputError
+        For an unknown ``model`` name, an unknown ``device``, or ``"cuda"`` where CUDA is not available.
+    """
+    _check_model_device(model, device)
     key = (model if isinstance(model, str) else id(model), str(device))
     with _trackers_lock:
         tracker = _trackers.get(key)
@@ -37,45 +47,97 @@ def get_tracker(model="deeppt", device=None) -> DeepTracker:
     return tracker
 
 
+def _check_model_device(model, device) -> None:
+    """``model``: a packaged weights name or a DeepPT; ``device``: None, "auto", or a usable device."""
+    import torch
+
+    from .model import DeepPT
+    from .weights import WEIGHTS
+
+    if isinstance(model, str):
+        if model not in WEIGHTS:
+            raise InputError(f"model: expected one of {sorted(WEIGHTS)} or a DeepPT instance, got {model!r}")
+    elif not isinstance(model, DeepPT):
+        raise InputError(f"model: expected one of {sorted(WEIGHTS)} or a DeepPT instance, got {_describe(model)}")
+    if device is None or (isinstance(device, str) and device == "auto"):
+        return
+    if not isinstance(device, (str, torch.device)):
+        raise InputError(f"device: expected None, 'auto', 'cpu' or 'cuda', got {_describe(device)}")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError, TypeError):
+        raise InputError(f"device: expected None, 'auto', 'cpu' or 'cuda', got {device!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"device: expected a device that is available here (CUDA is not), got {device!r}")
+    if dev.type not in ("cpu", "cuda"):
+        raise InputError(f"device: expected None, 'auto', 'cpu' or 'cuda', got {device!r}")
+
+
 def _describe(x) -> str:
     if isinstance(x, np.ndarray):
         return f"array of shape {x.shape} and dtype {x.dtype}"
     return f"{type(x).__name__} {x!r}"[:120]
 
 
-def _gray(name: str, img) -> np.ndarray:
-    """Check a cv2 image argument; return a contiguous (H, W) uint8 grey copy or view."""
+_IMAGE_LAYOUTS = "(H, W) grey, (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA"
+
+
+def _image(name: str, img) -> np.ndarray:
+    """Check a cv2 image argument (uint8, one of the layouts); return it as a plain ndarray."""
     if not isinstance(img, np.ndarray):
-        raise InputError(f"{name}: expected a numpy uint8 image of shape (H, W) or (H, W, 3), got {_describe(img)}")
+        raise InputError(f"{name}: expected a numpy uint8 image of shape {_IMAGE_LAYOUTS}, got {_describe(img)}")
+    img = np.asarray(img)  # a subclass (np.matrix, a masked array) as a plain array
     if img.dtype != np.uint8:
-        raise InputError(f"{name}: expected dtype uint8 (8-bit image), got {_describe(img)}")
-    if img.ndim == 3 and img.shape[2] == 1:
-        img = img[:, :, 0]
-    if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
-        raise InputError(f"{name}: expected shape (H, W) grey or (H, W, 3) BGR, got {_describe(img)}")
+        raise InputError(f"{name}: expected dtype uint8 (an 8-bit image), got {_describe(img)}")
+    if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (1, 3, 4))):
+        raise InputError(f"{name}: expected shape {_IMAGE_LAYOUTS}, got {_describe(img)}")
     if img.shape[0] < 1 or img.shape[1] < 1:
         raise InputError(f"{name}: expected a non-empty image, got {_describe(img)}")
+    return img
+
+
+def _to_gray(img: np.ndarray) -> np.ndarray:
+    """A checked image as a contiguous (H, W) uint8 grey copy or view (never written to)."""
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
     if img.ndim == 3:
-        return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_BGR2GRAY)
+        code = cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        return cv2.cvtColor(np.ascontiguousarray(img), code)
     return np.ascontiguousarray(img)
 
 
+def _gray(name: str, img) -> np.ndarray:
+    """Check a cv2 image argument; return a contiguous (H, W) uint8 grey copy or view."""
+    return _to_gray(_image(name, img))
+
+
+def _cv_type(img: np.ndarray) -> tuple:
+    """(H, W, channels): what cv2 compares for "the same size and type" (uint8 is checked already)."""
+    return img.shape[:2] + ((img.shape[2] if img.ndim == 3 else 1),)
+
+
 def _points(name: str, pts) -> np.ndarray:
-    """Check a cv2 point array: float32 (N, 2), (N, 1, 2) or (1, N, 2); return (N, 2) float32."""
+    """Check a cv2 point array: float32 (N, 2), (N, 1, 2) or (1, N, 2); return it as a plain float32
+    array (native byte order) of that shape."""
     if not isinstance(pts, np.ndarray):
         raise InputError(f"{name}: expected a float32 array of shape (N, 2), (N, 1, 2) or (1, N, 2), "
                          f"got {_describe(pts)}")
-    if pts.dtype != np.float32:
+    pts = np.asarray(pts)
+    if pts.dtype.kind != "f" or pts.dtype.itemsize != 4:
         raise InputError(f"{name}: expected dtype float32 (as cv2.calcOpticalFlowPyrLK), got {_describe(pts)}")
     ok = (pts.ndim == 2 and pts.shape[1] == 2) or (pts.ndim == 3 and pts.shape[2] == 2
                                                    and (pts.shape[1] == 1 or pts.shape[0] == 1))
     if not ok:
         raise InputError(f"{name}: expected shape (N, 2), (N, 1, 2) or (1, N, 2), got {_describe(pts)}")
-    return pts.reshape(-1, 2)
+    return pts.astype(np.float32, copy=False)
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
 def _int(name: str, value, low: int, high: int | None = None) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+    if not _is_int(value):
         raise InputError(f"{name}: expected an int, got {_describe(value)}")
     if value < low or (high is not None and value > high):
         rng = f">= {low}" if high is None else f"in [{low}, {high}]"
@@ -83,24 +145,47 @@ def _int(name: str, value, low: int, high: int | None = None) -> int:
     return int(value)
 
 
+def _real(name: str, value, what: str = "a float") -> float:
+    """A Python or numpy int or float (not a bool, not a string) as a float."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise InputError(f"{name}: expected {what}, got {_describe(value)}")
+    return float(value)
+
+
 def _win_size(win) -> tuple[int, int]:
     try:
-        w, h = (int(v) for v in win)
-        if w != win[0] or h != win[1]:
-            raise ValueError
+        w, h = win
     except (TypeError, ValueError):
         raise InputError(f"winSize: expected a pair of ints (width, height), got {_describe(win)}") from None
-    if w < 3 or h < 3:
-        raise InputError(f"winSize: expected both sides >= 3 (as cv2), got {(w, h)}")
+    if not (_is_int(w) and _is_int(h)):
+        raise InputError(f"winSize: expected a pair of ints (width, height), got {_describe(win)}")
+    w, h = int(w), int(h)
+    if not (3 <= w <= _MAX_WIN and 3 <= h <= _MAX_WIN):
+        raise InputError(f"winSize: expected both sides in [3, {_MAX_WIN}] (cv2 needs > 2), got {(w, h)}")
     return w, h
 
 
-def _criteria(crit) -> tuple:
+def _criteria(crit, name: str = "criteria") -> tuple:
     try:
         kind, count, eps = crit
-        return int(kind), int(count), float(eps)
     except (TypeError, ValueError):
-        raise InputError(f"criteria: expected a tuple (type, maxCount, epsilon), got {_describe(crit)}") from None
+        raise InputError(f"{name}: expected a tuple (type, maxCount, epsilon), got {_describe(crit)}") from None
+    if not (_is_int(kind) and _is_int(count)) or isinstance(eps, (bool, np.bool_)) \
+            or not isinstance(eps, (int, float, np.integer, np.floating)):
+        raise InputError(f"{name}: expected a tuple (type, maxCount, epsilon) of (int, int, float), "
+                         f"got {_describe(crit)}")
+    if not (-_INT_MAX - 1 <= kind <= _INT_MAX and -_INT_MAX - 1 <= count <= _INT_MAX):
+        raise InputError(f"{name}: expected type and maxCount within a C int, got {_describe(crit)}")
+    if not np.isfinite(eps):
+        raise InputError(f"{name}: expected a finite epsilon, got {_describe(crit)}")
+    return int(kind), int(count), float(eps)
+
+
+def _min_eig(value) -> float:
+    out = _real("minEigThreshold", value)
+    if not np.isfinite(out):
+        raise InputError(f"minEigThreshold: expected a finite float, got {out}")
+    return out
 
 
 def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, err=None, winSize=(21, 21),
@@ -111,10 +196,12 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     Parameters
     ----------
     prevImg, nextImg : ndarray
-        ``(H, W)`` grey or ``(H, W, 3)`` BGR uint8, the same shape and type. Not modified.
+        ``(H, W)`` grey, ``(H, W, 1)``, ``(H, W, 3)`` BGR or ``(H, W, 4)`` BGRA uint8 (colour is
+        converted to grey), the same size and number of channels, at least 1x1. Any strides; read-only
+        arrays are fine. Not modified.
     prevPts : ndarray
-        ``(N, 2)``, ``(N, 1, 2)`` or ``(1, N, 2)`` float32, (x, y) pixels, (0, 0) the centre of the
-        top-left pixel. Not modified.
+        ``(N, 2)``, ``(N, 1, 2)`` or ``(1, N, 2)`` float32 (either byte order), (x, y) pixels, (0, 0)
+        the centre of the top-left pixel. Not modified.
     nextPts : ndarray, optional
         With ``cv2.OPTFLOW_USE_INITIAL_FLOW`` in ``flags``: the initial guesses, the same size as
         ``prevPts`` (required then). When it is a float32 array of prevPts' shape it is also the
@@ -122,22 +209,23 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     status, err : ndarray, optional
         Output buffers ``(N, 1)`` uint8 / float32, written when given with that shape and dtype.
     winSize : (int, int)
-        Window of the final Lucas-Kanade refinement (seeded by the deep estimate, kept only where it
-        moves the point at most 6 px and tracks back to within 1 px of where it started). The deep
-        search window is fixed: +-18 px per pyramid level.
+        Both sides in [3, 1024]. Window of the final Lucas-Kanade refinement (seeded by the deep
+        estimate, kept only where it moves the point at most 6 px and tracks back to within 1 px of
+        where it started). The deep search window is fixed: +-18 px per pyramid level.
     maxLevel : int
-        Pyramid levels above the image, as in cv2 (0 = none); level L searches +-18 px at scale
-        ``2**-L``, so 3 levels reach about +-144 px. Reduced while a level would be under 24 px.
-    criteria : (type, maxCount, epsilon)
-        Termination of the Lucas-Kanade refinement.
+        Pyramid levels above the image, as in cv2 (0 = none; any int up to ``2**31 - 1``); level L
+        searches +-18 px at scale ``2**-L``, so 3 levels reach about +-144 px. Reduced while a level
+        would be under 24 px.
+    criteria : (int type, int maxCount, float epsilon)
+        Termination of the Lucas-Kanade refinement; ``epsilon`` finite.
     flags : int
         ``cv2.OPTFLOW_USE_INITIAL_FLOW`` seeds the search from ``nextPts``;
         ``cv2.OPTFLOW_LK_GET_MIN_EIGENVALS`` makes ``err`` KLT's minimum-eigenvalue measure of each
         point's ``winSize`` neighbourhood (as cv2 returns it) instead of ``1 - score``.
     minEigThreshold : float
-        Passed to the Lucas-Kanade refinement: where its measure is below, the refinement is skipped
+        Finite. Passed to the Lucas-Kanade refinement: where its measure is below, the refinement is skipped
         (the deep estimate stays).
-    model : str
+    model : str or DeepPT
         Packaged weights to use (``"deeppt"``).
     device : None, "cpu", "cuda" or "auto"
         Where the network runs; ``None`` is the CPU.
@@ -145,8 +233,9 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     Returns
     -------
     nextPts : ndarray
-        float32, the shape of ``prevPts``. Points that are not finite or lie outside the image come
-        back as given with status 0.
+        float32, the shape of ``prevPts``. Points that are not finite or lie outside the image (huge
+        coordinates included) come back as given with status 0; so do points whose initial guess is
+        not finite.
     status : ndarray
         ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
         window, its tracking score at least 0.5), else 0.
@@ -157,36 +246,38 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     Raises
     ------
     InputError
-        For a bad argument (a ``TypeError`` and ``ValueError``), naming it.
+        For a bad argument (a ``TypeError`` and ``ValueError``), naming it, saying what was expected
+        and what came. The images and parameters are checked even when ``prevPts`` is empty.
     """
-    prev = _gray("prevImg", prevImg)
-    nxt = _gray("nextImg", nextImg)
-    if prevImg.shape != nextImg.shape:
-        raise InputError(f"nextImg: expected the shape of prevImg {prevImg.shape}, got {nextImg.shape}")
-    pts = _points("prevPts", prevPts)
-    flags = _int("flags", flags, 0)
-    level = _int("maxLevel", maxLevel, 0, _MAX_LEVEL_LIMIT)
+    prev_img, next_img = _image("prevImg", prevImg), _image("nextImg", nextImg)
+    if _cv_type(prev_img) != _cv_type(next_img):
+        raise InputError(f"nextImg: expected the shape of prevImg {prev_img.shape} (same size and type), "
+                         f"got {next_img.shape}")
+    pts_in = _points("prevPts", prevPts)
+    pts = pts_in.reshape(-1, 2)
+    flags = _int("flags", flags, 0, _INT_MAX)
+    level = min(_int("maxLevel", maxLevel, 0, _MAX_LEVEL_LIMIT), _LEVELS_CAP)
     win = _win_size(winSize)
     crit = _criteria(criteria)
-    try:
-        min_eig = float(minEigThreshold)
-    except (TypeError, ValueError):
-        raise InputError(f"minEigThreshold: expected a float, got {_describe(minEigThreshold)}") from None
+    min_eig = _min_eig(minEigThreshold)
     guess = None
     if flags & cv2.OPTFLOW_USE_INITIAL_FLOW:
         if nextPts is None:
-            raise InputError("nextPts: OPTFLOW_USE_INITIAL_FLOW needs nextPts with the initial guesses, got None")
-        guess = _points("nextPts", nextPts)
+            raise InputError("nextPts: expected the initial guesses (flags has OPTFLOW_USE_INITIAL_FLOW), got None")
+        guess = _points("nextPts", nextPts).reshape(-1, 2)
         if len(guess) != len(pts):
             raise InputError(f"nextPts: expected {len(pts)} points (as prevPts) with OPTFLOW_USE_INITIAL_FLOW, "
                              f"got {len(guess)}")
+    _check_model_device(model, device)
     if len(pts) == 0:
         return None, None, None
-    result = get_tracker(model, device).track(
+    tracker = get_tracker(model, device)
+    prev, nxt = _to_gray(prev_img), _to_gray(next_img)
+    result = tracker.track(
         prev, nxt, pts, None if guess is None else guess.copy(), level, win, crit, min_eig,
         min_eigenvalues=bool(flags & cv2.OPTFLOW_LK_GET_MIN_EIGENVALS))
     n = len(pts)
-    out_pts = result.points.reshape(prevPts.shape)
+    out_pts = result.points.reshape(pts_in.shape)
     out_status = result.found.astype(np.uint8).reshape(n, 1)
     if flags & cv2.OPTFLOW_LK_GET_MIN_EIGENVALS:
         out_err = result.min_eig.reshape(n, 1)
@@ -216,42 +307,61 @@ def goodFeaturesToTrackDeep(image, maxCorners, qualityLevel, minDistance, corner
     Parameters
     ----------
     image : ndarray
-        ``(H, W)`` grey or ``(H, W, 3)`` BGR uint8 (cv2 takes grey only; colour is converted).
+        ``(H, W)`` grey, ``(H, W, 1)``, ``(H, W, 3)`` BGR or ``(H, W, 4)`` BGRA uint8, at least 1x1 (cv2
+        takes one channel only; colour is converted). Not modified.
     maxCorners : int
         At most this many points; ``<= 0`` means no limit.
     qualityLevel : float
         In (0, 1]: relative to the best trackability of the image.
     minDistance : float
-        Minimum Euclidean distance between returned points, px.
+        Finite, ``>= 0``: minimum Euclidean distance between returned points, px.
     corners : ignored
         Kept for cv2's positional order; the result is always a new array.
     mask : ndarray, optional
-        ``(H, W)`` uint8; points only where it is non-zero.
+        ``(H, W)`` or ``(H, W, 1)`` uint8 or bool, the image's size; points only where it is non-zero.
     blockSize, useHarrisDetector, k : accepted and ignored
         The learned detector replaces the structure tensor.
+    model, device
+        As for :func:`calcOpticalFlowDeep`.
 
     Returns
     -------
     corners : ndarray or None
         ``(N, 1, 2)`` float32 (x, y), strongest first; ``None`` when nothing is found.
+
+    Raises
+    ------
+    InputError
+        For a bad argument, naming it, saying what was expected and what came.
     """
     gray = _gray("image", image)
-    max_corners = _int("maxCorners", maxCorners, -(2 ** 31))
-    try:
-        quality = float(qualityLevel)
-        min_dist = float(minDistance)
-    except (TypeError, ValueError):
-        raise InputError(f"qualityLevel/minDistance: expected floats, got {_describe(qualityLevel)}, "
-                         f"{_describe(minDistance)}") from None
+    max_corners = _int("maxCorners", maxCorners, -_INT_MAX - 1, _INT_MAX)
+    quality = _real("qualityLevel", qualityLevel)
     if not (0 < quality <= 1):
         raise InputError(f"qualityLevel: expected a float in (0, 1], got {quality}")
+    min_dist = _real("minDistance", minDistance)
     if not (min_dist >= 0) or not np.isfinite(min_dist):
         raise InputError(f"minDistance: expected a finite float >= 0, got {min_dist}")
     if mask is not None:
-        if not isinstance(mask, np.ndarray) or mask.dtype != np.uint8 or mask.shape != gray.shape:
-            raise InputError(f"mask: expected uint8 of shape {gray.shape}, got {_describe(mask)}")
+        mask = _mask(mask, gray.shape)
+    _check_model_device(model, device)
     prob = get_tracker(model, device).trackability(gray)
     return _select(prob, max_corners, quality, min_dist, mask)
+
+
+def _mask(mask, shape: tuple[int, int]) -> np.ndarray:
+    """A detection mask: uint8 or bool, ``(H, W)`` or ``(H, W, 1)`` of the image's size; as (H, W)."""
+    want = f"uint8 or bool of shape {shape} (the image's size)"
+    if not isinstance(mask, np.ndarray):
+        raise InputError(f"mask: expected {want}, got {_describe(mask)}")
+    mask = np.asarray(mask)
+    if mask.dtype not in (np.uint8, np.bool_):
+        raise InputError(f"mask: expected {want}, got {_describe(mask)}")
+    if mask.ndim == 3 and mask.shape[2] == 1:
+        mask = mask[:, :, 0]
+    if mask.shape != shape:
+        raise InputError(f"mask: expected {want}, got {_describe(mask)}")
+    return mask
 
 
 def _select(prob: np.ndarray, max_corners: int, quality: float, min_dist: float, mask) -> np.ndarray | None:

@@ -66,7 +66,7 @@ class Tracks:
         return self.points.reshape(-1, 1, 2)
 
     @staticmethod
-    def empty() -> "Tracks":
+    def empty() -> Tracks:
         return Tracks(np.zeros(0, np.int64), np.zeros((0, 2), np.float32), np.zeros(0, np.int32),
                       np.zeros(0, np.float32))
 
@@ -98,7 +98,8 @@ class PointTracker:
         ``cv2.calcOpticalFlowPyrLK`` (always OpenCV's, even when the plug-in replaced it).
     lk_params : dict, optional
         Keyword arguments for the flow function (``winSize``, ``maxLevel``, ``criteria``, ``flags``,
-        ``minEigThreshold``), as lk_track's ``lk_params``. Default: the functions' own defaults.
+        ``minEigThreshold``), as lk_track's ``lk_params``, checked here as the function checks them
+        (``flags`` without ``OPTFLOW_USE_INITIAL_FLOW``). Default: the functions' own defaults.
     detector : None, "deep" or "cv2"
         Which detector re-initialises: ``goodFeaturesToTrackDeep`` or OpenCV's
         ``cv2.goodFeaturesToTrack``. ``None``: ``"deep"`` for ``method="deep"``, ``"cv2"`` for
@@ -124,27 +125,30 @@ class PointTracker:
                  quality_level: float = 0.01, fb_check: bool = False, fb_threshold: float = 1.0,
                  history: int | None = None, method: str = "deep", lk_params: dict | None = None,
                  detector: str | None = None, block_size: int = 7, model="deeppt", device=None) -> None:
-        self.max_points = api._int("max_points", max_points, 1)
+        self.max_points = api._int("max_points", max_points, 1, api._INT_MAX)
         self.min_points = api._int("min_points", min_points, 0, self.max_points)
         self.min_distance = _float("min_distance", min_distance, 0.0)
         self.quality_level = _float("quality_level", quality_level, 0.0)
         if not 0 < self.quality_level <= 1:
             raise InputError(f"quality_level: expected a float in (0, 1], got {self.quality_level}")
+        if not isinstance(fb_check, (bool, np.bool_)):
+            raise InputError(f"fb_check: expected a bool, got {_describe(fb_check)}")
         self.fb_check = bool(fb_check)
         self.fb_threshold = _float("fb_threshold", fb_threshold, 0.0)
         self.history = None if history is None else api._int("history", history, 0)
-        if method not in _METHODS:
+        if not isinstance(method, str) or method not in _METHODS:
             raise InputError(f"method: expected one of {_METHODS}, got {_describe(method)}")
         self.method = method
         if detector is None:
             detector = "deep" if method == "deep" else "cv2"
-        if detector not in _DETECTORS:
+        if not isinstance(detector, str) or detector not in _DETECTORS:
             raise InputError(f"detector: expected None or one of {_DETECTORS}, got {_describe(detector)}")
         self.detector = detector
         if lk_params is not None and not isinstance(lk_params, dict):
             raise InputError(f"lk_params: expected a dict of calcOpticalFlowPyrLK keywords, got {_describe(lk_params)}")
-        self.lk_params = dict(lk_params or {})
-        self.block_size = api._int("block_size", block_size, 1)
+        self.lk_params = _lk_params(lk_params or {})
+        self.block_size = api._int("block_size", block_size, 1, api._INT_MAX)
+        api._check_model_device(model, device)
         self.model = model
         self.device = device
         self.reset()
@@ -296,11 +300,36 @@ class PointTracker:
             self._hist[int(i)] = h
 
 
+_LK_KEYS = ("winSize", "maxLevel", "criteria", "flags", "minEigThreshold")
+
+
+def _lk_params(params: dict) -> dict:
+    """Check ``lk_params`` once, when the tracker is made (not at the second frame): the known keys,
+    each value as :func:`~cvdeeppt.calcOpticalFlowDeep` checks it; no ``OPTFLOW_USE_INITIAL_FLOW``
+    (the tracker has no guesses to give). Returns the checked values, ``maxLevel`` capped at 31 (the
+    same pyramid; OpenCV's KLT fails to allocate larger ones)."""
+    unknown = sorted(str(k) for k in params if k not in _LK_KEYS)
+    if unknown:
+        raise InputError(f"lk_params: expected keys among {list(_LK_KEYS)}, got {unknown}")
+    out = {}
+    if "winSize" in params:
+        out["winSize"] = api._win_size(params["winSize"])
+    if "maxLevel" in params:
+        out["maxLevel"] = min(api._int("maxLevel", params["maxLevel"], 0, api._MAX_LEVEL_LIMIT), api._LEVELS_CAP)
+    if "criteria" in params:
+        out["criteria"] = api._criteria(params["criteria"])
+    if "flags" in params:
+        out["flags"] = api._int("flags", params["flags"], 0, api._INT_MAX)
+        if out["flags"] & cv2.OPTFLOW_USE_INITIAL_FLOW:
+            raise InputError(f"lk_params: expected flags without OPTFLOW_USE_INITIAL_FLOW (PointTracker has no "
+                             f"initial guesses), got {out['flags']}")
+    if "minEigThreshold" in params:
+        out["minEigThreshold"] = api._min_eig(params["minEigThreshold"])
+    return out
+
+
 def _float(name: str, value, low: float) -> float:
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: expected a float, got {_describe(value)}") from None
+    out = api._real(name, value)
     if not np.isfinite(out) or out < low:
         raise InputError(f"{name}: expected a finite float >= {low}, got {out}")
     return out

@@ -15,10 +15,9 @@ import threading
 from contextlib import contextmanager
 
 import cv2
-import numpy as np
 
 from . import _opencv, api
-from .api import InputError, _criteria, _describe, _int, _win_size
+from .api import InputError, _check_model_device, _criteria, _int, _min_eig, _win_size
 
 __all__ = ["SparseDeepOpticalFlow", "install", "installed", "opencv_function", "uninstall"]
 
@@ -161,12 +160,13 @@ class SparseDeepOpticalFlow:
         self.setTermCriteria(crit)
         self.setFlags(flags)
         self.setMinEigThreshold(minEigThreshold)
+        _check_model_device(model, device)
         self._model = model
         self._device = device
 
     @classmethod
     def create(cls, winSize=(21, 21), maxLevel=3, crit=api._DEFAULT_CRITERIA, flags=0, minEigThreshold=1e-4,
-               *, model="deeppt", device=None) -> "SparseDeepOpticalFlow":
+               *, model="deeppt", device=None) -> SparseDeepOpticalFlow:
         """A new instance; the arguments and their order are those of ``cv2.SparsePyrLKOpticalFlow.create``.
 
         Parameters
@@ -238,30 +238,21 @@ class SparseDeepOpticalFlow:
         return self._crit
 
     def setTermCriteria(self, crit) -> None:
-        try:
-            self._crit = _criteria(crit)
-        except InputError:
-            raise InputError(f"crit: expected a tuple (type, maxCount, epsilon), got {_describe(crit)}") from None
+        self._crit = _criteria(crit, "crit")
 
     def getFlags(self) -> int:
         """Operation flags (``cv2.OPTFLOW_*``)."""
         return self._flags
 
     def setFlags(self, flags) -> None:
-        self._flags = _int("flags", flags, 0)
+        self._flags = _int("flags", flags, 0, api._INT_MAX)
 
     def getMinEigThreshold(self) -> float:
         """Minimum KLT eigenvalue measure for the refinement step."""
         return self._min_eig
 
     def setMinEigThreshold(self, minEigThreshold) -> None:
-        try:
-            value = float(minEigThreshold)
-        except (TypeError, ValueError):
-            raise InputError(f"minEigThreshold: expected a float, got {_describe(minEigThreshold)}") from None
-        if not np.isfinite(value):
-            raise InputError(f"minEigThreshold: expected a finite float, got {value}")
-        self._min_eig = value
+        self._min_eig = _min_eig(minEigThreshold)
 
     def getDefaultName(self) -> str:
         """The algorithm's name, as ``cv2.Algorithm.getDefaultName``."""

@@ -92,13 +92,13 @@ def test_min_eigenvalue_flag_returns_klt_measure(pair):
     (dict(prevPts=[[1.0, 2.0]]), "prevPts: expected a float32 array"),
     (dict(prevImg=np.zeros((120, 160), np.float32)), "prevImg: expected dtype uint8"),
     (dict(prevImg=np.zeros((120, 160), np.uint16)), "prevImg: expected dtype uint8"),
-    (dict(prevImg=np.zeros((120, 160, 4), np.uint8)), r"prevImg: expected shape \(H, W\)"),
+    (dict(prevImg=np.zeros((120, 160, 2), np.uint8)), r"prevImg: expected shape \(H, W\)"),
     (dict(prevImg=np.zeros((0, 0), np.uint8)), "prevImg: expected a non-empty image"),
     (dict(nextImg=np.zeros((100, 160), np.uint8)), "nextImg: expected the shape of prevImg"),
     (dict(nextImg=np.zeros((120, 160, 3), np.uint8)), "nextImg: expected the shape of prevImg"),
     (dict(maxLevel=-1), r"maxLevel: expected an int in \[0"),
     (dict(maxLevel=1.5), "maxLevel: expected an int"),
-    (dict(winSize=(2, 2)), "winSize: expected both sides >= 3"),
+    (dict(winSize=(2, 2)), r"winSize: expected both sides in \[3, 1024\]"),
     (dict(winSize=5), "winSize: expected a pair of ints"),
     (dict(criteria=3), "criteria: expected a tuple"),
 ])
@@ -150,8 +150,8 @@ def test_features_mask_limit_and_blank_image():
 @pytest.mark.parametrize("kwargs, match", [
     (dict(qualityLevel=0.0), r"qualityLevel: expected a float in \(0, 1\]"),
     (dict(qualityLevel=-1), "qualityLevel"),
-    (dict(mask=np.ones((10, 10), np.uint8)), "mask: expected uint8 of shape"),
-    (dict(mask=np.ones((120, 160), bool)), "mask: expected uint8"),
+    (dict(mask=np.ones((10, 10), np.uint8)), "mask: expected uint8 or bool of shape"),
+    (dict(mask=np.ones((120, 160), np.float32)), "mask: expected uint8 or bool"),
     (dict(image=np.zeros((120, 160), np.float32)), "image: expected dtype uint8"),
     (dict(maxCorners=2.5), "maxCorners: expected an int"),
 ])
