@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import hashlib
+import io
 from importlib import resources
+from pathlib import Path
 
 import torch
 
@@ -21,9 +23,14 @@ class WeightsError(RuntimeError):
 
 
 def weights_path(name: str = "deeppt"):
-    """The packaged file of model ``name`` (a ``pathlib.Path``-like traversable)."""
-    if name not in WEIGHTS:
-        raise ValueError(f"model: expected one of {sorted(WEIGHTS)}, got {name!r}")
+    """The packaged file of model ``name`` (a ``pathlib.Path``-like traversable).
+
+    Raises :class:`~cvdeeppt.InputError` (a ``ValueError``) for a name that is not in :data:`WEIGHTS`.
+    """
+    if not isinstance(name, str) or name not in WEIGHTS:
+        from .api import InputError  # here, not at the top: api imports this module
+
+        raise InputError(f"model: expected one of {sorted(WEIGHTS)}, got {name!r}")
     return resources.files("cvdeeppt") / "weights" / WEIGHTS[name][0]
 
 
@@ -38,24 +45,39 @@ def load_pretrained(name: str = "deeppt", path=None, sha256: str | None = None) 
         Load this file instead of the packaged one (then ``sha256`` is checked if given).
     sha256 : str, optional
         Expected digest; defaults to the registered one for packaged weights.
+
+    Raises
+    ------
+    WeightsError
+        When the file cannot be read, its sha256 differs, or it is not a Deep-PT weights file (a
+        truncated file, another network, any pickle that ``weights_only=True`` refuses). The model
+        is first built on the ``meta`` device and compared with the file's tensors, so a foreign
+        config cannot make it allocate more than the file holds.
+    InputError
+        For an unknown ``name``.
     """
     if path is None:
         path = weights_path(name)
         sha256 = sha256 or WEIGHTS[name][1]
     try:
-        data = path.read_bytes() if hasattr(path, "read_bytes") else open(path, "rb").read()
+        data = path.read_bytes() if hasattr(path, "read_bytes") else Path(path).read_bytes()
     except OSError as exc:
         raise WeightsError(f"weights {name!r}: cannot read {path}: {exc}") from None
     digest = hashlib.sha256(data).hexdigest()
     if sha256 is not None and digest != sha256:
         raise WeightsError(f"weights {name!r}: sha256 of {path} is {digest}, expected {sha256}; "
                            "the file is altered or truncated (reinstall cvdeeppt)")
-    import io
-
     try:
         blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-        model = DeepPT(**blob["config"])
-        model.load_state_dict(blob["state_dict"], strict=True)
-    except Exception as exc:  # unpickling refused, wrong keys or shapes
+        config, state = blob["config"], blob["state_dict"]
+        with torch.device("meta"):  # the architecture the config asks for, without allocating it
+            expected = {k: tuple(v.shape) for k, v in DeepPT(**config).state_dict().items()}
+        found = {k: tuple(v.shape) for k, v in state.items()}
+        if found != expected:
+            wrong = sorted(set(found) ^ set(expected)) or sorted(k for k in found if found[k] != expected[k])
+            raise ValueError(f"tensors do not match the config {config} (first differences: {wrong[:3]})")
+        model = DeepPT(**config)
+        model.load_state_dict(state, strict=True)
+    except Exception as exc:  # noqa: BLE001 - anything the file does wrong: unpickling refused, keys, shapes
         raise WeightsError(f"weights {name!r}: {path} is not a Deep-PT weights file: {exc}") from None
     return model.eval()
