@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 
 import cv2
 import numpy as np
@@ -25,12 +26,14 @@ class InputError(TypeError, ValueError):
     """
 
 
-_trackers: dict[tuple, DeepTracker] = {}
+_trackers: OrderedDict[tuple, DeepTracker] = OrderedDict()
 _trackers_lock = threading.Lock()
+_INSTANCE_TRACKERS = 4  # trackers kept for models passed as instances (a fresh one per call must not pile up)
 
 
 def get_tracker(model="deeppt", device=None) -> DeepTracker:
-    """The shared :class:`~cvdeeppt.tracker.DeepTracker` for ``(model, device)`` (built once).
+    """The shared :class:`~cvdeeppt.tracker.DeepTracker` for ``(model, device)`` (built once; for models
+    passed as instances, the last four are kept).
 
     Raises
     ------
@@ -44,6 +47,11 @@ def get_tracker(model="deeppt", device=None) -> DeepTracker:
         if tracker is None:
             tracker = DeepTracker(model, device)
             _trackers[key] = tracker
+            instances = [k for k in _trackers if not isinstance(k[0], str)]
+            for old in instances[:-_INSTANCE_TRACKERS]:
+                del _trackers[old]
+        else:
+            _trackers.move_to_end(key)
     return tracker
 
 
