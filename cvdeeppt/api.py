@@ -246,7 +246,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         not finite.
     status : ndarray
         ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
-        window, its tracking score at least 0.5), else 0.
+        window, its tracking score at least 0.5, and tracked back from its new position it returns
+        within 1 px: the tracker's ``fb_check``), else 0.
     err : ndarray
         ``(N, 1)`` float32: ``1 - score`` in [0, 1] (0 for points that were not tracked at all).
     Empty ``prevPts`` returns ``(None, None, None)``, as cv2.

@@ -6,8 +6,9 @@ comparison) inside. Each frame goes through :meth:`PointTracker.update`:
 1. the live points are tracked from the previous frame (Deep-PT reuses the previous frame's feature
    pyramid: the tower runs once per new frame, see :class:`~cvdeeppt.tracker.DeepTracker`);
 2. optionally they are tracked back and kept only where they return within ``fb_threshold`` px;
-3. points with status 0 (for Deep-PT: outside the image, peak on the search-window border, or a
-   tracking score under the threshold), or leaving the image, are reported once in
+3. points with status 0 (for Deep-PT: outside the image, peak on the search-window border, a
+   tracking score under the threshold, or failing the tracker's own forward-backward check), or
+   leaving the image, are reported once in
    :attr:`PointTracker.lost` and removed;
 4. when fewer than ``min_points`` are alive, new points are detected (``goodFeaturesToTrackDeep``,
    or ``cv2.goodFeaturesToTrack`` for ``detector="cv2"``) at least ``min_distance`` px away from the
@@ -88,7 +89,9 @@ class PointTracker:
     fb_check : bool
         Also track each point back to the previous frame and drop it when it does not return within
         ``fb_threshold`` px (lk_track's ``d < 1`` check). Doubles the matching cost; with Deep-PT it
-        does not run the network again (both frames' features are cached).
+        does not run the network again (both frames' features are cached), and it repeats the check
+        that Deep-PT's status already includes (``DeepTracker`` option ``fb_check``), so it is only
+        worth it with another threshold or with KLT.
     fb_threshold : float
         Largest allowed forward-backward distance, px (max over x and y, as lk_track).
     history : int or None

@@ -25,13 +25,14 @@ HALF_RF = RECEPTIVE_FIELD // 2
 
 DEFAULTS = {
     "score_threshold": 0.5,   # status 0 when the tracking score (sigmoid of the score head) is below
+    "fb_check": 1.0,          # > 0: status 0 unless tracking back from the result returns within this (px)
     "keep_initial": True,     # also search around the initial guess at every level below the top
     "klt_hypothesis": False,  # also search, at level 0, around where pyramidal Lucas-Kanade went
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
                               # weights of this sigma, px), so a change of gain or bias does not bias it
-    "refine_max_shift": 6.0,  # the refinement is kept only where it moves the point at most this far (px)
+    "refine_max_shift": 24.0,  # the refinement is kept only where it moves the point at most this far (px)
     "refine_fb": 1.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
     "dense_pixels": 1 << 15,  # levels up to this many pixels are correlated densely with all points
     "precision": "auto",      # "fp32", "bf16", or "auto": bf16 where the device computes it natively
@@ -289,11 +290,19 @@ class DeepTracker:
         """Track ``points`` (N, 2) float (x, y) from ``prev_gray`` to ``next_gray`` (H, W) uint8.
 
         ``guess`` (N, 2) seeds the search (default: no motion). Points that are not finite or lie
-        outside the image are returned unchanged with ``found`` False. ``win_size``, ``criteria`` and
+        outside the image are returned unchanged with ``found`` False. ``found`` is True where the
+        result lies in the image, the score map's peak is not on the window's border, the score
+        reaches ``score_threshold`` and (``fb_check``) tracking back from the result returns within
+        ``fb_check`` px of the point. ``win_size``, ``criteria`` and
         ``min_eig_threshold`` drive the final Lucas-Kanade refinement (seeded by the deep estimate,
         see :data:`DEFAULTS`); with ``min_eigenvalues`` the result's ``min_eig`` holds its minimum
         eigenvalue measure as cv2 computes it.
         """
+        return self._track(prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold,
+                           min_eigenvalues, fb=True)
+
+    def _track(self, prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold,
+               min_eigenvalues, fb: bool) -> TrackResult:
         h, w = prev_gray.shape
         n = len(points)
         pts = points.astype(np.float64)
@@ -323,6 +332,12 @@ class DeepTracker:
         out[idx] = est.astype(np.float32)
         score[idx] = sc
         found[idx] = inside & ~on_border & (sc >= self.options["score_threshold"])
+        if fb and self.options["fb_check"] > 0 and found.any():
+            # forward-backward check: track the found points back from where they went, from scratch
+            sel = np.flatnonzero(found)
+            back = self._track(next_gray, prev_gray, out[sel], None, max_level, win_size, criteria,
+                               min_eig_threshold, False, fb=False)
+            found[sel] &= np.abs(back.points - pts[sel]).max(1) < self.options["fb_check"]
         return TrackResult(out, found, score, min_eig)
 
     def _pair_bytes(self, h: int, w: int) -> int:

@@ -40,9 +40,8 @@ def _acc(results, name):
 
 
 @_xfail({
-    "kitti2015_occ": "measured deep 74.2/77.6 % vs KLT-FB 65.1/69.2 % at 1/3 px, target KLT-FB + 10",
-    "sintel_clean": "measured deep 70.9/74.9 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
-    "sintel_final": "measured deep 71.7/81.2 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    "sintel_clean": "measured deep 71.6/75.3 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    "sintel_final": "measured deep 72.8/81.9 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, name):
     a = _acc(results, name)
@@ -50,19 +49,15 @@ def test_beats_forward_backward_klt_by_10_points(results, name):
 
 
 @_xfail({
-    "sintel_clean": "measured deep 70.9/73.8/74.9 % vs DIS 71.8/76.6/78.9 % at 1/2/3 px, target above DIS",
-    "sintel_final": "measured deep 71.7/77.9/81.2 % vs DIS 71.8/81.5/86.0 % at 1/2/3 px, target above DIS",
+    "sintel_clean": "measured deep 71.6/74.3/75.3 % vs DIS 71.8/76.6/78.9 % at 1/2/3 px, target above DIS",
+    "sintel_final": "measured deep 72.8/78.7/81.9 % vs DIS 71.8/81.5/86.0 % at 1/2/3 px, target above DIS",
 })
 def test_beats_dis(results, name):
     a = _acc(results, name)
     assert all(d > s for d, s in zip(a["deep"], a["dis"])), a
 
 
-@_xfail({
-    "kitti2015_occ": "measured 90.4 % of status-1 points within 3 px, target 95 %",
-    "sintel_clean": "measured 92.6 % of status-1 points within 3 px, target 95 %",
-    "sintel_final": "measured 88.9 % of status-1 points within 3 px, target 95 %",
-})
+@pytest.mark.parametrize("name", DATASETS)
 def test_kept_points_are_right(results, name):
     m = results[name]["deep"]
     assert m["kept"] > 0.3, m
