@@ -415,6 +415,7 @@ def weight_files(draw):
     return b""
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning:torch._weights_only_unpickler")  # torch on damaged pickles
 @settings(FUZZ, max_examples=60)
 @given(data=weight_files())
 def test_load_pretrained_on_damaged_files(data, tmp_path_factory):
