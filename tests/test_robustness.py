@@ -105,7 +105,7 @@ class Crashes:
 class Hangs:
     """The call never returns (run in a subprocess, killed after a few seconds)."""
 
-    text: str = "hangs (never returns, 100 % CPU)"
+    text: str = "hangs (still running after 8 s, then killed)"
 
 
 @dataclass(frozen=True)
