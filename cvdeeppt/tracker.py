@@ -86,8 +86,11 @@ def _resolve_precision(precision: str, device: torch.device) -> torch.dtype:
     if device.type == "cuda":
         native = torch.cuda.is_bf16_supported()
     else:
-        native = device.type == "cpu" and torch.backends.mkldnn.is_available() and \
-            bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        try:
+            native = device.type == "cpu" and torch.backends.mkldnn.is_available() and \
+                bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):  # a torch build without the oneDNN query
+            native = False
     return torch.bfloat16 if native else torch.float32
 
 
