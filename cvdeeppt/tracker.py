@@ -52,7 +52,7 @@ class TrackResult:
     points: np.ndarray  # (N, 2) float32 (x, y) in frame t+1
     found: np.ndarray   # (N,) bool
     score: np.ndarray   # (N,) float32 tracking score in [0, 1]
-    min_eig: np.ndarray  # (N,) float32 Lucas-Kanade minimum eigenvalue measure (when asked for)
+    min_eig: np.ndarray  # (N,) float32 cv2's minimum-eigenvalue measure of each point's patch
 
 
 def _resolve_device(device) -> torch.device:
@@ -182,12 +182,12 @@ class DeepTracker:
     # -- features --------------------------------------------------------------------------------
     def pyramid(self, gray: np.ndarray) -> _Pyramid:
         """The cached pyramid of ``gray`` (H, W) uint8, keyed by a hash of its content."""
-        key = hashlib.blake2b(gray.tobytes(), digest_size=16,
-                              person=b"%dx%d" % gray.shape[:2]).hexdigest()
+        own = np.array(gray, copy=True, order="C")  # hashed and kept: another thread may refill ``gray``
+        key = hashlib.blake2b(own.data, digest_size=16, person=b"%dx%d" % own.shape[:2]).hexdigest()
         with self._cache_lock:
             pyr = self._cache.get(key)
             if pyr is None:
-                pyr = _Pyramid(gray.copy())
+                pyr = _Pyramid(own)
                 self._cache[key] = pyr
                 while len(self._cache) > self.options["cache_size"]:
                     self._cache.popitem(last=False)
@@ -295,17 +295,18 @@ class DeepTracker:
         ``guess`` (N, 2) seeds the search (default: no motion). Points that are not finite or lie
         outside the image are returned unchanged with ``found`` False. ``found`` is True where the
         result lies in the image, the score map's peak is not on the window's border, the score
-        reaches ``score_threshold`` and (``fb_check``) tracking back from the result returns within
-        ``fb_check`` px of the point. ``win_size``, ``criteria`` and
-        ``min_eig_threshold`` drive the final Lucas-Kanade refinement (seeded by the deep estimate,
-        see :data:`DEFAULTS`); with ``min_eigenvalues`` the result's ``min_eig`` holds its minimum
-        eigenvalue measure as cv2 computes it.
+        reaches ``score_threshold``, the point's ``win_size`` patch has texture (cv2's
+        minimum-eigenvalue measure, returned in ``min_eig``, at least ``min_eig_threshold``) and
+        (``fb_check``) tracking back from the result returns within ``fb_check`` px of the point.
+        ``win_size``, ``criteria`` and ``min_eig_threshold`` also drive the final Lucas-Kanade
+        refinement (seeded by the deep estimate, see :data:`DEFAULTS`). ``min_eigenvalues`` is
+        accepted for callers that ask for ``min_eig``; it is always computed.
         """
         return self._track(prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold,
-                           min_eigenvalues, fb=True)
+                           fb=True)
 
     def _track(self, prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold,
-               min_eigenvalues, fb: bool) -> TrackResult:
+               fb: bool) -> TrackResult:
         h, w = prev_gray.shape
         n = len(points)
         pts = points.astype(np.float64)
@@ -327,19 +328,20 @@ class DeepTracker:
         else:
             est, sc, on_border = self._deep(prev_gray, next_gray, p, initial, top, win_size, criteria)
         min_eig = np.zeros(n, np.float32)
-        if self.options["refine"] or min_eigenvalues:
-            est, eig = self._refine(prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold,
-                                    min_eigenvalues)
-            min_eig[idx] = eig
+        eig = self._min_eig(prev_gray, next_gray, p, win_size, min_eig_threshold)
+        min_eig[idx] = eig
+        if self.options["refine"]:
+            est = self._refine(prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold)
         inside = (est[:, 0] >= 0) & (est[:, 0] <= w - 1) & (est[:, 1] >= 0) & (est[:, 1] <= h - 1)
         out[idx] = est.astype(np.float32)
         score[idx] = sc
-        found[idx] = inside & ~on_border & (sc >= self.options["score_threshold"])
+        # as cv2: a patch without texture (minimum-eigenvalue measure under the threshold) is not found
+        found[idx] = inside & ~on_border & (sc >= self.options["score_threshold"]) & (eig >= min_eig_threshold)
         if fb and self.options["fb_check"] > 0 and found.any():
             # forward-backward check: track the found points back from where they went, from scratch
             sel = np.flatnonzero(found)
             back = self._track(next_gray, prev_gray, out[sel], None, max_level, win_size, criteria,
-                               min_eig_threshold, False, fb=False)
+                               min_eig_threshold, fb=False)
             found[sel] &= np.abs(back.points - pts[sel]).max(1) < self.options["fb_check"]
         return TrackResult(out, found, score, min_eig)
 
@@ -443,19 +445,20 @@ class DeepTracker:
         flow[bad] = initial[bad]
         return flow
 
-    def _refine(self, prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold, min_eigenvalues):
+    @staticmethod
+    def _min_eig(prev_gray, next_gray, p, win_size, min_eig_threshold) -> np.ndarray:
+        """cv2's minimum-eigenvalue measure of each point's ``win_size`` patch in ``prev_gray``."""
+        p32 = p.astype(np.float32).reshape(-1, 1, 2)
+        _, _, err = _opencv.calcOpticalFlowPyrLK(
+            prev_gray, next_gray, p32, p32.copy(), winSize=tuple(win_size), maxLevel=0,
+            criteria=(cv2.TERM_CRITERIA_COUNT, 1, 0), minEigThreshold=min_eig_threshold,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW | cv2.OPTFLOW_LK_GET_MIN_EIGENVALS)
+        return np.nan_to_num(err.ravel().astype(np.float32), nan=0.0)
+
+    def _refine(self, prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold):
         """Lucas-Kanade seeded by the deep estimate, kept only where it agrees with it."""
         o = self.options
         p32 = p.astype(np.float32).reshape(-1, 1, 2)
-        eig = np.zeros(len(p), np.float32)
-        if min_eigenvalues:  # cv2's measure, on the images as given
-            _, _, err = _opencv.calcOpticalFlowPyrLK(
-                prev_gray, next_gray, p32, est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size),
-                maxLevel=0, criteria=(cv2.TERM_CRITERIA_COUNT, 1, 0), minEigThreshold=min_eig_threshold,
-                flags=cv2.OPTFLOW_USE_INITIAL_FLOW | cv2.OPTFLOW_LK_GET_MIN_EIGENVALS)
-            eig = err.ravel().astype(np.float32)
-        if not o["refine"]:
-            return est, eig
         if o["refine_norm"] > 0:
             prev_gray = self.pyramid(prev_gray).normalize(o["refine_norm"])
             next_gray = self.pyramid(next_gray).normalize(o["refine_norm"])
@@ -474,7 +477,7 @@ class DeepTracker:
             keep &= (st_b.ravel() > 0) & (np.abs(back.reshape(-1, 2) - p).max(1) < o["refine_fb"])
         out = est.copy()
         out[keep] = lk[keep]
-        return out, eig
+        return out
 
     # -- detection -------------------------------------------------------------------------------
     @torch.inference_mode()
