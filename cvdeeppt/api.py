@@ -231,8 +231,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         ``cv2.OPTFLOW_LK_GET_MIN_EIGENVALS`` makes ``err`` KLT's minimum-eigenvalue measure of each
         point's ``winSize`` neighbourhood (as cv2 returns it) instead of ``1 - score``.
     minEigThreshold : float
-        Finite. Passed to the Lucas-Kanade refinement: where its measure is below, the refinement is skipped
-        (the deep estimate stays).
+        Finite. As cv2: a point whose ``winSize`` patch has a minimum-eigenvalue measure below it gets
+        status 0. Also passed to the Lucas-Kanade refinement.
     model : str or DeepPT
         Packaged weights to use (``"deeppt"``).
     device : None, "cpu", "cuda" or "auto"
@@ -246,8 +246,9 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         not finite.
     status : ndarray
         ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
-        window, its tracking score at least 0.5, and tracked back from its new position it returns
-        within 1 px: the tracker's ``fb_check``), else 0.
+        window, its tracking score at least 0.5, its patch textured as cv2's ``minEigThreshold`` rule
+        asks, and tracked back from its new position it returns within 1 px: the tracker's
+        ``fb_check``), else 0.
     err : ndarray
         ``(N, 1)`` float32: ``1 - score`` in [0, 1] (0 for points that were not tracked at all).
     Empty ``prevPts`` returns ``(None, None, None)``, as cv2.
