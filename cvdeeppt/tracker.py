@@ -37,7 +37,7 @@ DEFAULTS = {
     "dense_pixels": 1 << 15,  # levels up to this many pixels are correlated densely with all points
     "precision": "auto",      # "fp32", "bf16", or "auto": bf16 where the device computes it natively
     "point_chunk": 4096,      # points carried through the pyramid together (bounds memory)
-    "feature_budget_mb": 2048,  # pairs whose feature pyramids exceed this are tracked in blocks on crops
+    "feature_budget_mb": 2048.0,  # pairs whose feature pyramids exceed this are tracked in blocks on crops
     "chunk": 128,             # points per window gather (small enough to stay in cache: fastest)
     "tile_pixels": 1 << 19,   # the tower runs over strips of about this many output pixels (bounds memory)
     "cache_size": 2,          # images whose feature pyramids are kept (keyed by content hash)
@@ -74,6 +74,40 @@ def _local_norm(gray: np.ndarray, sigma: float) -> np.ndarray:
     var = cv2.GaussianBlur(g * g, (0, 0), sigma) - mean * mean
     z = (g - mean) / np.sqrt(np.maximum(var, 4.0))
     return np.clip(128 + 40 * z, 0, 255).astype(np.uint8)
+
+
+def _check_gray(name: str, img) -> None:
+    from .api import InputError, _describe
+
+    if not (isinstance(img, np.ndarray) and img.dtype == np.uint8 and img.ndim == 2 and img.size > 0):
+        raise InputError(f"{name}: expected a non-empty (H, W) uint8 grey image, got {_describe(img)}")
+
+
+def _check_options(options: dict) -> None:
+    """Names from :data:`DEFAULTS`; values of the default's kind (numbers finite and >= 0, counts >= 1)."""
+    from .api import InputError, _describe
+
+    unknown = set(options) - set(DEFAULTS)
+    if unknown:
+        raise InputError(f"DeepTracker: unknown options {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+    for key, value in options.items():
+        default = DEFAULTS[key]
+        if isinstance(default, bool):
+            ok = isinstance(value, (bool, np.bool_))
+        elif isinstance(default, str):
+            ok = value in ("auto", "fp32", "bf16")
+        elif isinstance(default, int):
+            ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)) \
+                and value >= (0 if key == "dense_pixels" else 1)
+        else:
+            ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)) \
+                and bool(np.isfinite(value)) and value >= 0
+        if not ok:
+            kind = {bool: "a bool", str: "'auto', 'fp32' or 'bf16'", int: "an int >= 1"}.get(
+                type(default), "a finite float >= 0")
+            if key == "dense_pixels":
+                kind = "an int >= 0"
+            raise InputError(f"DeepTracker: option {key}: expected {kind}, got {_describe(value)}")
 
 
 def _resolve_precision(precision: str, device: torch.device) -> torch.dtype:
@@ -166,9 +200,10 @@ class DeepTracker:
     """
 
     def __init__(self, model="deeppt", device=None, **options) -> None:
-        unknown = set(options) - set(DEFAULTS)
-        if unknown:
-            raise TypeError(f"DeepTracker: unknown options {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+        from .api import _check_model_device  # here: api imports this module
+
+        _check_model_device(model, device)
+        _check_options(options)
         self.options = {**DEFAULTS, **options}
         self.device = _resolve_device(device)
         net = load_pretrained(model) if isinstance(model, str) else model
@@ -300,10 +335,30 @@ class DeepTracker:
         (``fb_check``) tracking back from the result returns within ``fb_check`` px of the point.
         ``win_size``, ``criteria`` and ``min_eig_threshold`` also drive the final Lucas-Kanade
         refinement (seeded by the deep estimate, see :data:`DEFAULTS`). ``min_eigenvalues`` is
-        accepted for callers that ask for ``min_eig``; it is always computed.
+        accepted for callers that ask for ``min_eig``; it is always computed. Bad arguments raise
+        :class:`~cvdeeppt.InputError`.
         """
+        max_level, win_size, criteria, min_eig_threshold = self._check_track(
+            prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold)
         return self._track(prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold,
                            fb=True)
+
+    def _check_track(self, prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold):
+        from .api import InputError, _criteria, _describe, _int, _min_eig, _win_size
+
+        _check_gray("prev_gray", prev_gray)
+        _check_gray("next_gray", next_gray)
+        if next_gray.shape != prev_gray.shape:
+            raise InputError(f"next_gray: expected the shape of prev_gray {prev_gray.shape}, got {next_gray.shape}")
+        if not (isinstance(points, np.ndarray) and points.ndim == 2 and points.shape[1] == 2
+                and points.dtype.kind == "f"):
+            raise InputError(f"points: expected an (N, 2) float array of (x, y), got {_describe(points)}")
+        if guess is not None and not (isinstance(guess, np.ndarray) and guess.shape == points.shape
+                                      and guess.dtype.kind == "f"):
+            raise InputError(f"guess: expected None or a float array of the points' shape {points.shape}, "
+                             f"got {_describe(guess)}")
+        return (_int("max_level", max_level, 0, 2**31 - 1), _win_size(win_size), _criteria(criteria),
+                _min_eig(min_eig_threshold))
 
     def _track(self, prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold,
                fb: bool) -> TrackResult:
@@ -487,6 +542,7 @@ class DeepTracker:
         The features are cached for the tracking call that usually follows, unless the image is too
         large for the feature budget: then the tower and the head run strip by strip.
         """
+        _check_gray("gray", gray)
         h, w = gray.shape
         if self._pair_bytes(h, w) / 2 <= self.options["feature_budget_mb"] * 2**20:
             return self._detect(self.features(self.pyramid(gray), 0))

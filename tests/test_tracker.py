@@ -1,11 +1,14 @@
-"""The tracker's memory bounds give the same answers as the direct path: point chunks, image
-blocks for pairs too large for the feature budget, strip-wise detection."""
+"""DeepTracker: its memory bounds give the same answers as the direct path (point chunks, image
+blocks for pairs too large for the feature budget, strip-wise detection), CUDA against the CPU, and
+its own argument checks (it is public), fuzzed."""
 import cv2
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from cvdeeppt import DeepTracker
+from cvdeeppt import DeepTracker, InputError
 from tests.conftest import textured_image
 
 
@@ -66,3 +69,57 @@ def test_cuda_matches_cpu(pair, points, precision):
     d = np.abs(gpu.points - cpu.points).max(1)
     assert np.quantile(d, 0.99) <= (0.05 if precision == "fp32" else 0.1)
     assert (gpu.found == cpu.found).mean() >= 0.98
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"model": 5}, "model: expected"),
+    ({"device": "tpu"}, "device: expected"),
+    ({"cache": 3}, "unknown options"),
+    ({"chunk": 0}, "option chunk: expected an int >= 1"),
+    ({"score_threshold": "high"}, "option score_threshold: expected a finite float"),
+    ({"fb_check": float("nan")}, "option fb_check: expected a finite float"),
+    ({"refine": 1}, "option refine: expected a bool"),
+    ({"precision": "fp16"}, "option precision: expected 'auto', 'fp32' or 'bf16'"),
+])
+def test_constructor_checks(kwargs, match):
+    with pytest.raises(InputError, match=match):
+        DeepTracker(**kwargs)
+
+
+@pytest.fixture(scope="module")
+def tracker():
+    return DeepTracker()
+
+
+@pytest.mark.parametrize("args, kwargs, match", [
+    ((np.zeros((20, 20), np.float32), np.zeros((20, 20), np.uint8), np.zeros((1, 2))), {}, "prev_gray: expected"),
+    ((np.zeros((20, 20), np.uint8), np.zeros((21, 20), np.uint8), np.zeros((1, 2))), {}, "next_gray: expected the shape"),
+    ((np.zeros((20, 20), np.uint8),) * 2 + (np.zeros((1, 1, 2)),), {}, r"points: expected an \(N, 2\) float"),
+    ((np.zeros((20, 20), np.uint8),) * 2 + (np.zeros((1, 2), np.int64),), {}, "points: expected"),
+    ((np.zeros((20, 20), np.uint8),) * 2 + (np.zeros((2, 2)),), {"guess": np.zeros((1, 2))}, "guess: expected"),
+    ((np.zeros((20, 20), np.uint8),) * 2 + (np.zeros((1, 2)),), {"max_level": -1}, "max_level"),
+    ((np.zeros((20, 20), np.uint8),) * 2 + (np.zeros((1, 2)),), {"win_size": (2, 2)}, "winSize"),
+])
+def test_track_checks(tracker, args, kwargs, match):
+    with pytest.raises(InputError, match=match):
+        tracker.track(*args, **kwargs)
+    with pytest.raises(InputError, match="gray: expected"):
+        tracker.trackability(np.zeros((4, 4, 3), np.uint8))
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(h=st.integers(1, 40), w=st.integers(1, 40), n=st.integers(0, 6),
+       dtype=st.sampled_from([np.float32, np.float64]), scale=st.sampled_from([1.0, 50.0, 1e9]),
+       level=st.integers(0, 5))
+def test_track_fuzz(tracker, h, w, n, dtype, scale, level):
+    """Any shape of image and points: documented outputs, inputs untouched, nothing else raised."""
+    rng = np.random.default_rng(h * 41 + w)
+    a = rng.integers(0, 256, (h, w), dtype=np.uint8)
+    b = np.roll(a, 1, 1)
+    pts = (rng.standard_normal((n, 2)) * scale).astype(dtype)
+    copies = [x.copy() for x in (a, b, pts)]
+    r = tracker.track(a, b, pts, max_level=level)
+    assert r.points.shape == (n, 2) and r.points.dtype == np.float32
+    assert r.found.shape == (n,) and r.found.dtype == bool and r.score.shape == (n,)
+    for x, c in zip((a, b, pts), copies):
+        np.testing.assert_array_equal(x, c)
