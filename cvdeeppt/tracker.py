@@ -173,7 +173,7 @@ class _Pyramid:
         self.normalized: dict[float, np.ndarray] = {}
         self.lock = threading.Lock()
 
-    def normalize(self, sigma: float) -> np.ndarray:
+    def local_norm(self, sigma: float) -> np.ndarray:
         """Level 0 under :func:`_local_norm` (computed once per sigma)."""
         with self.lock:
             if sigma not in self.normalized:
@@ -515,8 +515,8 @@ class DeepTracker:
         o = self.options
         p32 = p.astype(np.float32).reshape(-1, 1, 2)
         if o["refine_norm"] > 0:
-            prev_gray = self.pyramid(prev_gray).normalize(o["refine_norm"])
-            next_gray = self.pyramid(next_gray).normalize(o["refine_norm"])
+            prev_gray = self.pyramid(prev_gray).local_norm(o["refine_norm"])
+            next_gray = self.pyramid(next_gray).local_norm(o["refine_norm"])
         lk, st, _ = _opencv.calcOpticalFlowPyrLK(
             prev_gray, next_gray, p32, est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size),
             maxLevel=o["refine_levels"], criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,

@@ -35,7 +35,9 @@ def _run(h, w, n):
     r = subprocess.run([sys.executable, "-c", SCRIPT, str(h), str(w), str(n)], cwd=REPO, capture_output=True,
                        text=True, timeout=1800, check=False)
     assert r.returncode == 0, r.stderr[-2000:]
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    print(f"{w}x{h}, {n} points: {out}")  # shown with pytest -s
+    return out
 
 
 @pytest.mark.slow
