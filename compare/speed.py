@@ -293,8 +293,7 @@ def report(result: dict, sizes, counts) -> str:
             for stage in ("tower_prev", "tower_next", "match_score_refine", "total")]
     parts.append("\n### Deep-PT cold call, by stage (ms)\n\n"
                  + _table(["stage"] + [f"{p} ({prof[p]['dtype']})" for p in prof], rows))
-    for key, title, xs, label in (("by_points", "points", counts, "points"),
-                                  ("by_size", "image size", [f"{w}x{hh}" for w, hh in sizes], "size")):
+    for key, title, label in (("by_points", "points", "points"), ("by_size", "image size", "size")):
         data = result[key]
         keys = list(data)
         rows = [[str(k)] + [_fmt_ms(data[k][name]) for name in METHODS]

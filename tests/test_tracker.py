@@ -93,7 +93,8 @@ def tracker():
 
 @pytest.mark.parametrize("args, kwargs, match", [
     ((np.zeros((20, 20), np.float32), np.zeros((20, 20), np.uint8), np.zeros((1, 2))), {}, "prev_gray: expected"),
-    ((np.zeros((20, 20), np.uint8), np.zeros((21, 20), np.uint8), np.zeros((1, 2))), {}, "next_gray: expected the shape"),
+    ((np.zeros((20, 20), np.uint8), np.zeros((21, 20), np.uint8), np.zeros((1, 2))), {},
+     "next_gray: expected the shape"),
     ((np.zeros((20, 20), np.uint8),) * 2 + (np.zeros((1, 1, 2)),), {}, r"points: expected an \(N, 2\) float"),
     ((np.zeros((20, 20), np.uint8),) * 2 + (np.zeros((1, 2), np.int64),), {}, "points: expected"),
     ((np.zeros((20, 20), np.uint8),) * 2 + (np.zeros((2, 2)),), {"guess": np.zeros((1, 2))}, "guess: expected"),
