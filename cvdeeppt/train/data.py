@@ -140,19 +140,22 @@ class PairBatch:
     visible: torch.Tensor
 
 
-def _homography(rng: np.random.Generator, size: int) -> np.ndarray:
+def _homography(rng: np.random.Generator, size: int, strong: bool = False) -> np.ndarray:
+    """A random homography about the crop centre; ``strong`` widens scale, rotation, shear and
+    perspective (a ground plane seen at a grazing angle, an object coming at the camera)."""
     c = size / 2.0
     if rng.random() < 0.4:
         shift = rng.uniform(-3, 3, 2)
     else:
         shift = rng.uniform(-16, 16, 2)
-    angle = np.deg2rad(rng.normal(0, 6))
-    scale = np.exp(rng.uniform(-0.22, 0.22))
-    aniso = np.exp(rng.normal(0, 0.05))
-    shear = rng.normal(0, 0.04)
+    k = 2.0 if strong else 1.0
+    angle = np.deg2rad(rng.normal(0, 6 * k))
+    scale = np.exp(rng.uniform(-0.22, 0.22) * k)
+    aniso = np.exp(rng.normal(0, 0.05 * k))
+    shear = rng.normal(0, 0.04 * k)
     ca, sa = np.cos(angle) * scale, np.sin(angle) * scale
     m = np.array([[ca * aniso, -sa + shear, 0], [sa, ca / aniso, 0], [0, 0, 1]])
-    m[2, :2] = rng.normal(0, 4e-4, 2)
+    m[2, :2] = rng.normal(0, 4e-4 * k ** 2, 2)
     t0 = np.array([[1, 0, -c], [0, 1, -c], [0, 0, 1]])
     t1 = np.array([[1, 0, c + shift[0]], [0, 1, c + shift[1]], [0, 0, 1]])
     return t1 @ m @ t0
@@ -210,8 +213,9 @@ class SyntheticPairs(IterableDataset):
 
     def __init__(self, batch_pairs: int = 12, points: int = 128, size: int = 128, seed: int = 0,
                  start: int = 0, kitti: list | None = None, kitti_share: float = 0.5,
-                 clean: bool = False) -> None:
+                 clean: bool = False, strong_share: float = 0.0) -> None:
         super().__init__()
+        self.strong_share = strong_share  # pairs with strong geometry and a dark, low-contrast scene
         self.clean = clean  # geometry only: no occluders, highlights or photometric change (for tests)
         self.batch_pairs, self.points, self.size = batch_pairs, points, size
         self.seed, self.start = seed, start
@@ -239,7 +243,8 @@ class SyntheticPairs(IterableDataset):
         frame_t1 = cv2.remap(base, ap[..., 0].astype(np.float32), ap[..., 1].astype(np.float32),
                              cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101).astype(np.float32)
         # frame t: J(q) = base(A B(q)), B = homography + smooth deformation
-        hmg = _homography(rng, size)
+        strong = self.strong_share > 0 and rng.random() < self.strong_share
+        hmg = _homography(rng, size, strong)
         bq = grid @ hmg.T
         bq = bq[..., :2] / bq[..., 2:]
         bq = bq + _deformation(rng, size)
@@ -260,6 +265,9 @@ class SyntheticPairs(IterableDataset):
             spec_t1 = cv2.warpAffine(spec, np.array([[1, 0, shift[0]], [0, 1, shift[1]]]), (size, size))
             frame_t = frame_t + (255 - frame_t) * spec
             frame_t1 = frame_t1 + (255 - frame_t1) * spec_t1
+        if strong and rng.random() < 0.5:  # a dark, low-contrast scene
+            gain = rng.uniform(0.2, 0.6)
+            frame_t, frame_t1 = frame_t * gain, frame_t1 * gain
         frame_t, frame_t1 = _photometric(rng, frame_t), _photometric(rng, frame_t1)
         return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t)
 

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from ..model import RADIUS, DeepPT, correlate, gather_windows, normalize, subpixel_peak
+from ..model import RADIUS, DeepPT, normalize, subpixel_peak
 from .data import HALF_RF, PairBatch, SyntheticPairs, kitti_pairs
 
 __all__ = ["TrainConfig", "train", "point_logits"]
@@ -38,27 +38,47 @@ class TrainConfig:
     kitti_root: str | None = None     # optional KITTI 2012/2015 training folder to mix in
     kitti_share: float = 0.5          # share of pairs drawn from KITTI when kitti_root is given
     checkpoint_minutes: float = 5.0   # how often to write the checkpoint
+    amp: bool = False                 # bfloat16 autocast for the tower (fast on AMX / AVX512-BF16 CPUs, GPUs)
+    init: str | None = None           # start from this weights file (fine-tuning) instead of random weights
+    strong_share: float = 0.0         # share of synthetic pairs with strong perspective, scale and darkness
     extra: dict = field(default_factory=dict)
 
 
-def point_logits(model: DeepPT, batch: PairBatch, device: torch.device, shuffle_windows: bool = False):
+def point_logits(model: DeepPT, batch: PairBatch, device: torch.device, shuffle_windows: bool = False,
+                 amp: bool = False):
     """Score maps of every query point of a batch.
 
     Returns logits ``(N, 37, 37)``, the query feature vectors ``(N, C)``, the true offset from the
     window centre ``(N, 2)`` and ``visible`` ``(N,)``. With ``shuffle_windows`` each window comes from
-    the next pair of the batch (a non-matching pair).
+    the next pair of the batch (a non-matching pair). With ``amp`` the tower runs in bfloat16
+    (autocast, channels-last); the correlation is always float32.
+
+    The logits equal ``correlate(query, gather_windows(...))`` (zero where the window leaves the
+    map), computed as one dense product per pair and a gather of the logits: far cheaper to
+    differentiate than gathering ``37 x 37 x C`` feature windows.
     """
-    ft = model.tower(normalize(batch.frame_t.to(device)))
-    ft1 = model.tower(normalize(batch.frame_t1.to(device)))
+    frames = torch.cat([batch.frame_t, batch.frame_t1]).to(device)
     b, k, _ = batch.query.shape
-    q = batch.query.to(device).reshape(-1, 2)
-    bidx = torch.arange(b, device=device).repeat_interleave(k)
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+        if amp:
+            frames = frames.contiguous(memory_format=torch.channels_last)
+        feats = model.tower(normalize(frames))
+    feats = feats.float()
+    ft, ft1 = feats[:b], feats[b:]
+    _, c, h, w = ft1.shape
+    q = batch.query.to(device)  # (B, K, 2) pixel coordinates
     fq = q - HALF_RF  # pixel -> feature-map coordinates
-    query = ft[bidx, :, fq[:, 1], fq[:, 0]]
-    wb = (bidx + 1) % b if shuffle_windows else bidx
-    windows, _ = gather_windows(ft1, wb, fq)
-    logits = correlate(query, windows)
-    offset = batch.truth.to(device).reshape(-1, 2) - q.float()
+    bidx = torch.arange(b, device=device).repeat_interleave(k)
+    query = ft[bidx, :, fq[..., 1].reshape(-1), fq[..., 0].reshape(-1)]  # (N, C)
+    target = ft1[(torch.arange(b, device=device) + 1) % b] if shuffle_windows else ft1
+    dense = torch.bmm(query.view(b, k, c), target.flatten(2))  # (B, K, h * w)
+    offsets = torch.arange(-RADIUS, RADIUS + 1, device=device)
+    xs = fq[..., 0].reshape(-1, 1) + offsets[None]  # (N, 37)
+    ys = fq[..., 1].reshape(-1, 1) + offsets[None]
+    inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
+    index = ys.clamp(0, h - 1)[:, :, None] * w + xs.clamp(0, w - 1)[:, None, :]  # (N, 37, 37)
+    logits = dense.view(b * k, h * w).gather(1, index.flatten(1)).view_as(index) * inside
+    offset = batch.truth.to(device).reshape(-1, 2) - q.reshape(-1, 2).float()
     return logits, query, offset, batch.visible.to(device).reshape(-1)
 
 
@@ -101,6 +121,14 @@ def train(cfg: TrainConfig) -> str:
         ck = torch.load(ckpt_path, map_location=device, weights_only=True)
         model.load_state_dict(ck["model"], strict=True)
         state, opt_state = ck["state"], ck["optimizer"]
+    elif cfg.init:
+        from ..weights import load_pretrained
+
+        init = load_pretrained(path=cfg.init)
+        if init.config != model.config:
+            raise ValueError(f"--init {cfg.init}: its config {init.config} differs from "
+                             f"--channels/--out-channels {model.config}")
+        model.load_state_dict(init.state_dict(), strict=True)
     kitti = kitti_pairs(cfg.kitti_root) if cfg.kitti_root else None
 
     for stage in (1, 2, 3):
@@ -112,7 +140,8 @@ def train(cfg: TrainConfig) -> str:
             opt.load_state_dict(opt_state)
         opt_state = None
         data = SyntheticPairs(cfg.batch_pairs, cfg.points, cfg.size, seed=cfg.seed * 1000 + stage,
-                              start=state["step"], kitti=kitti, kitti_share=cfg.kitti_share)
+                              start=state["step"], kitti=kitti, kitti_share=cfg.kitti_share,
+                              strong_share=cfg.strong_share)
         loader = DataLoader(data, batch_size=None, num_workers=cfg.workers,
                             persistent_workers=False, prefetch_factor=4 if cfg.workers else None)
         total, budget = cfg.steps[stage - 1], cfg.minutes[stage - 1] * 60
@@ -168,7 +197,7 @@ def _save_checkpoint(path: str, model, opt, state) -> None:
 
 def _stage_step(stage: int, model: DeepPT, batch: PairBatch, device, cfg: TrainConfig):
     if stage == 1:
-        logits, _, offset, visible = point_logits(model, batch, device)
+        logits, _, offset, visible = point_logits(model, batch, device, amp=cfg.amp)
         keep = visible & (offset.abs().max(1).values <= RADIUS - 0.5)
         logits, offset = logits[keep], offset[keep]
         target = _soft_target(offset, cfg.sigma)
@@ -182,13 +211,13 @@ def _stage_step(stage: int, model: DeepPT, batch: PairBatch, device, cfg: TrainC
     with torch.no_grad():
         model.tower.eval()
         shuffle = stage == 2
-        logits, query, offset, visible = point_logits(model, batch, device)
+        logits, query, offset, visible = point_logits(model, batch, device, amp=cfg.amp)
         est, _ = subpixel_peak(logits)
         err = (est - offset).norm(dim=1)
         in_window = offset.abs().max(1).values <= RADIUS
         if stage == 2:
             # a third of the points are matched against another pair's window: true non-matches
-            mis_logits, _, _, _ = point_logits(model, batch, device, shuffle_windows=shuffle)
+            mis_logits, _, _, _ = point_logits(model, batch, device, shuffle_windows=shuffle, amp=cfg.amp)
             n = logits.shape[0]
             swap = torch.rand(n, device=device) < 1 / 3
             logits = torch.where(swap[:, None, None], mis_logits, logits)

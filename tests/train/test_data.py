@@ -10,8 +10,9 @@ from cvdeeppt.train.data import HALF_RF, SyntheticPairs, kitti_pairs, read_kitti
 pytest.importorskip("skimage")
 
 
-def test_truth_is_exact_on_clean_pairs():
-    ds = SyntheticPairs(batch_pairs=4, points=200, size=128, seed=3, clean=True)
+@pytest.mark.parametrize("strong_share", [0.0, 1.0])
+def test_truth_is_exact_on_clean_pairs(strong_share):
+    ds = SyntheticPairs(batch_pairs=4, points=200, size=128, seed=3, clean=True, strong_share=strong_share)
     b = ds.batch(0)
     errs = []
     for i in range(4):
@@ -36,6 +37,21 @@ def test_batches_are_deterministic_and_shaped():
     assert not torch.equal(a.frame_t, c.frame_t)
     assert a.frame_t.shape == (2, 1, 128, 128) and a.query.shape == (2, 16, 2) and a.visible.dtype == torch.bool
     assert 0 <= a.frame_t.min() and a.frame_t.max() <= 255
+
+
+def _non_translation(b):
+    """Per pair, the spread of the displacement around its median: 0 for a pure shift."""
+    d = (b.truth - b.query.float()).numpy()
+    return np.median(np.abs(d - np.median(d, 1, keepdims=True)).max(-1), 1)
+
+
+def test_strong_share_widens_the_geometry():
+    plain = SyntheticPairs(batch_pairs=16, points=200, seed=2, clean=True).batch(0)
+    strong = SyntheticPairs(batch_pairs=16, points=200, seed=2, clean=True, strong_share=1.0).batch(0)
+    assert np.median(_non_translation(strong)) > 1.5 * np.median(_non_translation(plain))
+    # the default stream is unchanged by the option's existence
+    again = SyntheticPairs(batch_pairs=16, points=200, seed=2, clean=True, strong_share=0.0).batch(0)
+    assert torch.equal(plain.truth, again.truth)
 
 
 def write_kitti_fixture(root, n=2, h=140, w=180, shift=(3.25, -1.5)):

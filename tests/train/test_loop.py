@@ -4,7 +4,10 @@ import json
 import pytest
 import torch
 
+from cvdeeppt.model import DeepPT, correlate, gather_windows, normalize
 from cvdeeppt.train.__main__ import main
+from cvdeeppt.train.data import HALF_RF, SyntheticPairs
+from cvdeeppt.train.loop import point_logits
 from cvdeeppt.weights import load_pretrained
 from tests.train.test_data import write_kitti_fixture
 
@@ -36,3 +39,56 @@ def test_kitti_root_mixes_real_flow(tmp_path):
           "--workers", "0", "--channels", "8", "--out-channels", "16", "--kitti-root", str(root),
           "--kitti-share", "1.0"])
     assert (out / "deeppt.pt").exists()
+
+
+@pytest.mark.parametrize("shuffle", [False, True])
+def test_point_logits_equal_window_correlation(shuffle):
+    """The dense training correlation equals gathering each 37x37 window and correlating it."""
+    torch.manual_seed(0)
+    batch = SyntheticPairs(batch_pairs=3, points=24, size=96, seed=1).batch(0)
+    model = DeepPT(8, 16).eval()
+    logits, query, offset, _ = point_logits(model, batch, torch.device("cpu"), shuffle_windows=shuffle)
+    with torch.no_grad():
+        ft, ft1 = model.tower(normalize(batch.frame_t)), model.tower(normalize(batch.frame_t1))
+    b, k, _ = batch.query.shape
+    fq = batch.query.reshape(-1, 2) - HALF_RF
+    bidx = torch.arange(b).repeat_interleave(k)
+    windows, _ = gather_windows(ft1, (bidx + 1) % b if shuffle else bidx, fq)
+    expected = correlate(ft[bidx, :, fq[:, 1], fq[:, 0]], windows)
+    torch.testing.assert_close(logits, expected, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(offset, (batch.truth - batch.query.float()).reshape(-1, 2))
+
+
+def test_amp_logits_stay_close_to_float32():
+    torch.manual_seed(0)
+    batch = SyntheticPairs(batch_pairs=2, points=16, size=96, seed=4).batch(0)
+    model = DeepPT(8, 16).eval()
+    with torch.no_grad():
+        full, _, _, _ = point_logits(model, batch, torch.device("cpu"))
+        half, _, _, _ = point_logits(model, batch, torch.device("cpu"), amp=True)
+    assert half.dtype == torch.float32
+    assert (half - full).abs().max() <= 0.05 * full.abs().max()
+
+
+def test_init_fine_tunes_from_a_weights_file(tmp_path):
+    base = ["--batch-pairs", "2", "--points", "8", "--size", "96", "--workers", "0",
+            "--channels", "8", "--out-channels", "16"]
+    main(["--out", str(tmp_path / "a"), "--steps", "1,1,1"] + base)
+    start = tmp_path / "a" / "deeppt.pt"
+    main(["--out", str(tmp_path / "b"), "--steps", "1,1,1", "--lr", "0,0,0", "--amp", "--init", str(start),
+          "--strong-share", "0.5"] + base)
+    a = torch.load(start, weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "b" / "deeppt.pt", weights_only=True)["state_dict"]
+    # with a zero learning rate only batch-norm statistics move: every learned tensor is the start's
+    learned = [k for k in a if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert learned and all(torch.equal(a[k], b[k]) for k in learned)
+    summary = json.loads(open(tmp_path / "b" / "summary.json").read())
+    assert summary["config"]["init"] == str(start) and summary["config"]["amp"] is True
+
+
+def test_init_with_another_architecture_names_the_argument(tmp_path):
+    main(["--out", str(tmp_path / "a"), "--steps", "1,1,1", "--batch-pairs", "2", "--points", "8", "--size", "96",
+          "--workers", "0", "--channels", "8", "--out-channels", "16"])
+    with pytest.raises(ValueError, match="--init .*differs"):
+        main(["--out", str(tmp_path / "b"), "--steps", "1,1,1", "--init", str(tmp_path / "a" / "deeppt.pt"),
+              "--channels", "16", "--out-channels", "16", "--workers", "0"])
