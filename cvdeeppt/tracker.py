@@ -28,6 +28,9 @@ DEFAULTS = {
     "fb_check": 1.0,          # > 0: status 0 unless tracking back from the result returns within this (px)
     "keep_initial": True,     # also search around the initial guess at every level below the top
     "klt_hypothesis": False,  # also search, at level 0, around where pyramidal Lucas-Kanade went
+    "neighbours": 8,          # > 0: also search, at level 0, around the median motion of this many nearest
+                              # other points whose first match is trusted (0: off)
+    "neighbour_pool": 4096,   # at most this many trusted points (evenly subsampled) serve as neighbours
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
@@ -83,6 +86,9 @@ def _check_gray(name: str, img) -> None:
         raise InputError(f"{name}: expected a non-empty (H, W) uint8 grey image, got {_describe(img)}")
 
 
+_ZERO_OK = ("dense_pixels", "neighbours")  # int options for which 0 is allowed
+
+
 def _check_options(options: dict) -> None:
     """Names from :data:`DEFAULTS`; values of the default's kind (numbers finite and >= 0, counts >= 1)."""
     from .api import InputError, _describe
@@ -98,14 +104,14 @@ def _check_options(options: dict) -> None:
             ok = value in ("auto", "fp32", "bf16")
         elif isinstance(default, int):
             ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)) \
-                and value >= (0 if key == "dense_pixels" else 1)
+                and value >= (0 if key in _ZERO_OK else 1)
         else:
             ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)) \
                 and bool(np.isfinite(value)) and value >= 0
         if not ok:
             kind = {bool: "a bool", str: "'auto', 'fp32' or 'bf16'", int: "an int >= 1"}.get(
                 type(default), "a finite float >= 0")
-            if key == "dense_pixels":
+            if key in _ZERO_OK:
                 kind = "an int >= 0"
             raise InputError(f"DeepTracker: option {key}: expected {kind}, got {_describe(value)}")
 
@@ -378,13 +384,19 @@ class DeepTracker:
         p = pts[idx]
         initial = np.zeros_like(p) if guess is None else guess[idx].astype(np.float64) - p
         top = self.max_level((h, w), max_level)
-        if self._pair_bytes(h, w) > self.options["feature_budget_mb"] * 2**20:
-            est, sc, on_border = self._deep_blocks(prev_gray, next_gray, p, initial, top, win_size, criteria)
-        else:
-            est, sc, on_border = self._deep(prev_gray, next_gray, p, initial, top, win_size, criteria)
+        est, sc, on_border = self._deep_any(prev_gray, next_gray, p, initial, top, win_size, criteria)
         min_eig = np.zeros(n, np.float32)
         eig = self._min_eig(prev_gray, next_gray, p, win_size, min_eig_threshold)
         min_eig[idx] = eig
+        if self.options["neighbours"] > 0:
+            trusted = ~on_border & (sc >= self.options["score_threshold"]) & (eig >= min_eig_threshold)
+            nbr = self._neighbour_flow(p, est - p, trusted)
+            # a second level-0 search where the neighbours' motion points elsewhere: the estimate's
+            # window and the neighbours' window, the higher peak logit wins
+            sub = np.flatnonzero(np.abs(nbr - (est - p)).max(1) >= 2.0)
+            if len(sub):
+                est[sub], sc[sub], on_border[sub] = self._deep_any(
+                    prev_gray, next_gray, p[sub], est[sub] - p[sub], 0, win_size, criteria, extra=nbr[sub])
         if self.options["refine"]:
             est = self._refine(prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold)
         inside = (est[:, 0] >= 0) & (est[:, 0] <= w - 1) & (est[:, 1] >= 0) & (est[:, 1] <= h - 1)
@@ -404,20 +416,56 @@ class DeepTracker:
         """Bytes of the feature pyramids of two ``h x w`` images (the coarser levels add a third)."""
         return int(2 * h * w * 4 / 3 * self.net.config["out_channels"] * self.dtype.itemsize)
 
-    def _deep(self, prev_gray, next_gray, p, initial, top, win_size, criteria):
-        """Deep-PT on whole images: estimates ``(n, 2)``, scores ``(n,)``, peak on the window border ``(n,)``."""
-        klt = self._klt_flow(prev_gray, next_gray, p, initial, top, win_size, criteria) \
-            if self.options["klt_hypothesis"] else None
+    def _neighbour_flow(self, p: np.ndarray, flow: np.ndarray, trusted: np.ndarray) -> np.ndarray:
+        """Per point, the median ``flow`` of its ``neighbours`` nearest other trusted points ``(n, 2)``.
+
+        Points with no other trusted point keep their own flow. At most ``neighbour_pool`` trusted
+        points (evenly subsampled) are candidates, and distances are computed in blocks, so the cost
+        stays linear in the number of points.
+        """
+        pool = np.flatnonzero(trusted)
+        cap = self.options["neighbour_pool"]
+        if len(pool) > cap:
+            pool = pool[np.linspace(0, len(pool) - 1, cap).round().astype(np.int64)]
+        k = min(self.options["neighbours"], len(pool) - 1)
+        out = flow.copy()
+        if k < 1:
+            return out
+        cand = torch.from_numpy(p[pool])
+        rows = max(1, (1 << 22) // len(pool))
+        for a in range(0, len(p), rows):
+            d = torch.cdist(torch.from_numpy(p[a:a + rows]), cand)
+            # a point is not its own neighbour
+            own = torch.from_numpy(np.arange(a, min(a + rows, len(p)))[:, None] == pool[None, :])
+            nn = d.masked_fill_(own, float("inf")).topk(k, largest=False).indices.numpy()
+            out[a:a + rows] = np.median(flow[pool][nn], axis=1)
+        return out
+
+    def _deep_any(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None):
+        """:meth:`_deep`, or :meth:`_deep_blocks` for pairs whose feature pyramids exceed the budget."""
+        h, w = prev_gray.shape
+        if self._pair_bytes(h, w) > self.options["feature_budget_mb"] * 2**20:
+            return self._deep_blocks(prev_gray, next_gray, p, initial, top, win_size, criteria, extra)
+        return self._deep(prev_gray, next_gray, p, initial, top, win_size, criteria, extra)
+
+    def _deep(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None):
+        """Deep-PT on whole images: estimates ``(n, 2)``, scores ``(n,)``, peak on the window border ``(n,)``.
+
+        ``extra`` ``(n, 2)``: another flow hypothesis searched at level 0.
+        """
+        extras = [] if extra is None else [extra]
+        if self.options["klt_hypothesis"]:
+            extras.append(self._klt_flow(prev_gray, next_gray, p, initial, top, win_size, criteria))
         prev_pyr, next_pyr = self.pyramid(prev_gray), self.pyramid(next_gray)
         est, sc, border = np.empty_like(p), np.empty(len(p), np.float32), np.empty(len(p), bool)
         step = self.options["point_chunk"]
         for a in range(0, len(p), step):
             b = slice(a, a + step)
             est[b], sc[b], border[b] = self._deep_chunk(prev_pyr, next_pyr, p[b], initial[b],
-                                                        None if klt is None else klt[b], top)
+                                                        [e[b] for e in extras], top)
         return est, sc, border
 
-    def _deep_blocks(self, prev_gray, next_gray, p, initial, top, win_size, criteria):
+    def _deep_blocks(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None):
         """:meth:`_deep` on crops around blocks of points, for pairs whose features would not fit.
 
         Both images are cut to the same rectangle: the block's points and their initial guesses plus
@@ -437,7 +485,7 @@ class DeepTracker:
         inverse = inverse.ravel()
         for k in range(inverse.max() + 1):
             sel = np.flatnonzero(inverse == k)
-            ends = np.concatenate([p[sel], p[sel] + initial[sel]])
+            ends = np.concatenate([p[sel], p[sel] + initial[sel]] + ([] if extra is None else [p[sel] + extra[sel]]))
             lo = np.floor(ends.min(0) - reach).astype(np.int64) // align * align
             hi = np.ceil(ends.max(0) + reach).astype(np.int64)
             x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
@@ -445,13 +493,16 @@ class DeepTracker:
             off = np.array([x0, y0], np.float64)
             crop_top = self.max_level((y1 - y0, x1 - x0), top)
             e, s, b = self._deep(prev_gray[y0:y1, x0:x1], next_gray[y0:y1, x0:x1], p[sel] - off, initial[sel],
-                                 crop_top, win_size, criteria)
+                                 crop_top, win_size, criteria, None if extra is None else extra[sel])
             est[sel], sc[sel], border[sel] = e + off, s, b
         return est, sc, border
 
     @torch.inference_mode()
-    def _deep_chunk(self, prev_pyr, next_pyr, p, initial, klt, top):
-        """Coarse-to-fine search of one chunk of points, and its tracking scores."""
+    def _deep_chunk(self, prev_pyr, next_pyr, p, initial, extras, top):
+        """Coarse-to-fine search of one chunk of points, and its tracking scores.
+
+        ``extras``: further flow hypotheses ``(n, 2)`` searched at level 0.
+        """
         flow = initial.copy()
         for level in range(top, -1, -1):
             s = 2.0 ** level
@@ -462,8 +513,8 @@ class DeepTracker:
             # hypotheses: the estimate handed down by the coarser level, and the initial guess (so a
             # wrong coarse match cannot pull a slow point away); the higher peak logit wins
             hyps = [flow] if level == top or not self.options["keep_initial"] else [flow, initial]
-            if level == 0 and klt is not None:
-                hyps.append(klt)
+            if level == 0:
+                hyps += extras
             new, logits = self._search(prev_map, next_map, q, q + hyps[0] / s)
             peak = logits.flatten(1).max(1).values
             for hyp in hyps[1:]:

@@ -47,9 +47,45 @@ def test_blocks_on_crops_equal_whole_images(pair, points):
     guess = points + np.float32([3.0, -2.0])
     for kw in ({}, {"guess": guess}):
         ref, out = _track(whole, pair, points, **kw), _track(blocks, pair, points, **kw)
-        np.testing.assert_allclose(out.points, ref.points, atol=1e-4)
+        # the tower on a crop rounds a few features differently (bf16); the final Lucas-Kanade step
+        # may then stop one iteration apart (its eps is 0.01 px)
+        np.testing.assert_allclose(out.points, ref.points, atol=1e-3)
         np.testing.assert_array_equal(out.found, ref.found)
-        np.testing.assert_allclose(out.score, ref.score, atol=1e-5)
+        np.testing.assert_allclose(out.score, ref.score, atol=1e-3)
+
+
+def test_neighbour_flow_is_the_median_of_the_nearest_trusted_others():
+    tr = DeepTracker(neighbours=3)
+    p = np.array([[0, 0], [1, 0], [2, 0], [3, 0], [100, 0], [101, 0]], np.float64)
+    flow = np.array([[1, 1], [2, 2], [3, 3], [50, 50], [-7, 0], [9, 9]], np.float64)
+    trusted = np.array([True, True, True, True, True, False])
+    out = tr._neighbour_flow(p, flow, trusted)
+    np.testing.assert_array_equal(out[0], [3, 3])    # neighbours 1, 2, 3: itself is left out
+    np.testing.assert_array_equal(out[3], [2, 2])    # neighbours 2, 1, 0
+    np.testing.assert_array_equal(out[5], [3, 3])    # untrusted point 5 is nobody's neighbour
+    assert tr._neighbour_flow(p, flow, np.eye(6, dtype=bool)[0]).tolist() == flow.tolist()  # no other
+    capped = DeepTracker(neighbours=1, neighbour_pool=2)._neighbour_flow(p, flow, trusted)
+    np.testing.assert_array_equal(capped[1], flow[0])  # pool: points 0 and 4 (evenly subsampled)
+
+
+@pytest.mark.parametrize("budget", [2048.0, 1.0])
+def test_neighbours_find_points_beyond_their_own_reach(budget):
+    """A 26 px shift without a pyramid: points guessed at zero motion are out of the +-18 px reach,
+    and found through the neighbours that were given the motion (on whole images and on crops)."""
+    img = textured_image(200, 320)
+    shift = np.float32([26.0, 3.0])
+    nxt = cv2.warpAffine(img, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), (320, 200),
+                         borderMode=cv2.BORDER_REFLECT)
+    rng = np.random.default_rng(1)
+    pts = rng.uniform((40, 40), (260, 160), (120, 2)).astype(np.float32)
+    guess = pts + shift
+    lost = np.arange(0, 120, 6)
+    guess[lost] = pts[lost]
+    err = {}
+    for k in (0, 8):
+        r = DeepTracker(neighbours=k, feature_budget_mb=budget).track(img, nxt, pts, guess, max_level=0)
+        err[k] = np.abs(r.points[lost] - (pts[lost] + shift)).max(1)
+    assert np.median(err[0]) > 5 and np.quantile(err[8], 0.9) < 0.3, err
 
 
 def test_strip_wise_detection_equals_whole_image():
@@ -80,6 +116,8 @@ def test_cuda_matches_cpu(pair, points, precision):
     ({"fb_check": float("nan")}, "option fb_check: expected a finite float"),
     ({"refine": 1}, "option refine: expected a bool"),
     ({"precision": "fp16"}, "option precision: expected 'auto', 'fp32' or 'bf16'"),
+    ({"neighbours": -1}, "option neighbours: expected an int >= 0"),
+    ({"neighbour_pool": 0}, "option neighbour_pool: expected an int >= 1"),
 ])
 def test_constructor_checks(kwargs, match):
     with pytest.raises(InputError, match=match):
