@@ -194,6 +194,17 @@ def _highlights(rng: np.random.Generator, size: int) -> np.ndarray:
     return cv2.GaussianBlur(spec, (0, 0), rng.uniform(1, 3))
 
 
+def _motion_blur(img: np.ndarray, length: float, angle_deg: float) -> np.ndarray:
+    """Average along a centred line segment of ``length`` px at ``angle_deg`` (a linear motion blur)."""
+    size = int(np.ceil(length)) | 1
+    kernel = np.zeros((size, size), np.float32)
+    c = size // 2
+    d = 0.5 * length * np.array([np.cos(np.deg2rad(angle_deg)), np.sin(np.deg2rad(angle_deg))])
+    cv2.line(kernel, (int(round(c - d[0])), int(round(c - d[1]))), (int(round(c + d[0])), int(round(c + d[1]))),
+             1.0, 1, cv2.LINE_AA)
+    return cv2.filter2D(img, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT_101)
+
+
 def _photometric(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     img = img.astype(np.float32)
     gamma = np.exp(rng.normal(0, 0.2))
@@ -215,7 +226,7 @@ class SyntheticPairs(IterableDataset):
                  start: int = 0, kitti: list | None = None, kitti_share: float = 0.5,
                  clean: bool = False, strong_share: float = 0.0) -> None:
         super().__init__()
-        self.strong_share = strong_share  # pairs with strong geometry and a dark, low-contrast scene
+        self.strong_share = strong_share  # pairs with strong geometry, often dark or smeared by motion
         self.clean = clean  # geometry only: no occluders, highlights or photometric change (for tests)
         self.batch_pairs, self.points, self.size = batch_pairs, points, size
         self.seed, self.start = seed, start
@@ -268,6 +279,10 @@ class SyntheticPairs(IterableDataset):
         if strong and rng.random() < 0.5:  # a dark, low-contrast scene
             gain = rng.uniform(0.2, 0.6)
             frame_t, frame_t1 = frame_t * gain, frame_t1 * gain
+        if strong and rng.random() < 0.4:  # a fast camera: both frames smeared along about one direction
+            length, angle = rng.uniform(4, 16), rng.uniform(0, 180)
+            frame_t = _motion_blur(frame_t, length * np.exp(rng.normal(0, 0.15)), angle + rng.normal(0, 8))
+            frame_t1 = _motion_blur(frame_t1, length * np.exp(rng.normal(0, 0.15)), angle + rng.normal(0, 8))
         frame_t, frame_t1 = _photometric(rng, frame_t), _photometric(rng, frame_t1)
         return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t)
 

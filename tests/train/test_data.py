@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from cvdeeppt.model import RADIUS
-from cvdeeppt.train.data import HALF_RF, SyntheticPairs, kitti_pairs, read_kitti_flow
+from cvdeeppt.train.data import HALF_RF, SyntheticPairs, _motion_blur, kitti_pairs, read_kitti_flow
 
 pytest.importorskip("skimage")
 
@@ -52,6 +52,17 @@ def test_strong_share_widens_the_geometry():
     # the default stream is unchanged by the option's existence
     again = SyntheticPairs(batch_pairs=16, points=200, seed=2, clean=True, strong_share=0.0).batch(0)
     assert torch.equal(plain.truth, again.truth)
+
+
+@pytest.mark.parametrize("angle, axis", [(0.0, 1), (90.0, 0)])
+def test_motion_blur_smears_along_its_direction(angle, axis):
+    img = np.zeros((41, 41), np.float32)
+    img[20, 20] = 1.0
+    out = _motion_blur(img, 9.0, angle)
+    assert abs(out.sum() - 1.0) < 1e-5
+    line = out.sum(1 - axis)  # the profile along the blur direction
+    across = out.sum(axis)
+    assert (line > 0.05).sum() >= 8 and (across > 0.05).sum() <= 2
 
 
 def write_kitti_fixture(root, n=2, h=140, w=180, shift=(3.25, -1.5)):
