@@ -24,7 +24,7 @@ __all__ = ["DEFAULTS", "DeepTracker", "TrackResult"]
 HALF_RF = RECEPTIVE_FIELD // 2
 
 DEFAULTS = {
-    "score_threshold": 0.5,   # status 0 when the tracking score (sigmoid of the score head) is below
+    "score_threshold": 0.75,  # status 0 when the tracking score (sigmoid of the score head) is below
     "fb_check": 1.0,          # > 0: status 0 unless tracking back from the result returns within this (px)
     "keep_initial": True,     # also search around the initial guess at every level below the top
     "klt_hypothesis": False,  # also search, at level 0, around where pyramidal Lucas-Kanade went
@@ -395,8 +395,12 @@ class DeepTracker:
             # window and the neighbours' window, the higher peak logit wins
             sub = np.flatnonzero(np.abs(nbr - (est - p)).max(1) >= 2.0)
             if len(sub):
-                est[sub], sc[sub], on_border[sub] = self._deep_any(
-                    prev_gray, next_gray, p[sub], est[sub] - p[sub], 0, win_size, criteria, extra=nbr[sub])
+                e2, s2, b2 = self._deep_any(prev_gray, next_gray, p[sub], est[sub] - p[sub], 0, win_size,
+                                            criteria, extra=nbr[sub])
+                # only where the neighbours' window won; elsewhere the first search stands as it was
+                won = np.abs(e2 - est[sub]).max(1) > 0.5
+                sub = sub[won]
+                est[sub], sc[sub], on_border[sub] = e2[won], s2[won], b2[won]
         if self.options["refine"]:
             est = self._refine(prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold)
         inside = (est[:, 0] >= 0) & (est[:, 0] <= w - 1) & (est[:, 1] >= 0) & (est[:, 1] <= h - 1)
