@@ -246,7 +246,7 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         not finite.
     status : ndarray
         ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
-        window, its tracking score at least 0.5, its patch textured as cv2's ``minEigThreshold`` rule
+        window, its tracking score at least 0.75, its patch textured as cv2's ``minEigThreshold`` rule
         asks, and tracked back from its new position it returns within 1 px: the tracker's
         ``fb_check``), else 0.
     err : ndarray

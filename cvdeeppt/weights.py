@@ -14,7 +14,7 @@ __all__ = ["WEIGHTS", "WeightsError", "load_pretrained", "weights_path"]
 
 # name -> (file in cvdeeppt/weights/, sha256 of that file). MODEL_CARD.md states the same values.
 WEIGHTS: dict[str, tuple[str, str]] = {
-    "deeppt": ("deeppt.pt", "920000bea5f5e1cfd4811ea4f23b83078eed348d049866d1c883653891715c89"),
+    "deeppt": ("deeppt.pt", "5f6e6b791d4097d81fd54291cb95089cf372d3fb8e31af6041d62e07593c9e91"),
 }
 
 
