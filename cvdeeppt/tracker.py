@@ -389,25 +389,16 @@ class DeepTracker:
         eig = self._min_eig(prev_gray, next_gray, p, win_size, min_eig_threshold)
         min_eig[idx] = eig
         if self.options["neighbours"] > 0:
-            trusted = ~on_border & (sc >= self.options["score_threshold"]) & (eig >= min_eig_threshold)
-            nbr = self._neighbour_flow(p, est - p, trusted)
-            # a second level-0 search where the neighbours' motion points elsewhere: the estimate's
-            # window and the neighbours' window, the higher peak logit wins
-            sub = np.flatnonzero(np.abs(nbr - (est - p)).max(1) >= 2.0)
-            if len(sub):
-                e2, s2, b2 = self._deep_any(prev_gray, next_gray, p[sub], est[sub] - p[sub], 0, win_size,
-                                            criteria, extra=nbr[sub])
-                # only where the neighbours' window won; elsewhere the first search stands as it was
-                won = np.abs(e2 - est[sub]).max(1) > 0.5
-                sub = sub[won]
-                est[sub], sc[sub], on_border[sub] = e2[won], s2[won], b2[won]
+            trusted = self._reliable(sc, on_border, eig, min_eig_threshold)
+            est, sc, on_border = self._neighbour_search(prev_gray, next_gray, p, est, sc, on_border, trusted,
+                                                        win_size, criteria)
         if self.options["refine"]:
             est = self._refine(prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold)
         inside = (est[:, 0] >= 0) & (est[:, 0] <= w - 1) & (est[:, 1] >= 0) & (est[:, 1] <= h - 1)
         out[idx] = est.astype(np.float32)
         score[idx] = sc
         # as cv2: a patch without texture (minimum-eigenvalue measure under the threshold) is not found
-        found[idx] = inside & ~on_border & (sc >= self.options["score_threshold"]) & (eig >= min_eig_threshold)
+        found[idx] = inside & self._reliable(sc, on_border, eig, min_eig_threshold)
         if fb and self.options["fb_check"] > 0 and found.any():
             # forward-backward check: track the found points back from where they went, from scratch
             sel = np.flatnonzero(found)
@@ -419,6 +410,29 @@ class DeepTracker:
     def _pair_bytes(self, h: int, w: int) -> int:
         """Bytes of the feature pyramids of two ``h x w`` images (the coarser levels add a third)."""
         return int(2 * h * w * 4 / 3 * self.net.config["out_channels"] * self.dtype.itemsize)
+
+    def _reliable(self, sc, on_border, eig, min_eig_threshold) -> np.ndarray:
+        """Peak off the window border, score and texture at their thresholds (status, before the image
+        bounds and the backward check)."""
+        return ~on_border & (sc >= self.options["score_threshold"]) & (eig >= min_eig_threshold)
+
+    def _neighbour_search(self, prev_gray, next_gray, p, est, sc, on_border, trusted, win_size, criteria):
+        """A second level-0 search where the neighbours' motion points 2 px or more elsewhere.
+
+        Searches the estimate's window and the neighbours' window (the higher peak logit wins) and
+        replaces a point's estimate, score and border flag only where the neighbours' window won.
+        """
+        nbr = self._neighbour_flow(p, est - p, trusted)
+        sub = np.flatnonzero(np.abs(nbr - (est - p)).max(1) >= 2.0)
+        if len(sub) == 0:
+            return est, sc, on_border
+        e2, s2, b2 = self._deep_any(prev_gray, next_gray, p[sub], est[sub] - p[sub], 0, win_size, criteria,
+                                    extra=nbr[sub])
+        won = np.abs(e2 - est[sub]).max(1) > 0.5
+        sub = sub[won]
+        est, sc, on_border = est.copy(), sc.copy(), on_border.copy()
+        est[sub], sc[sub], on_border[sub] = e2[won], s2[won], b2[won]
+        return est, sc, on_border
 
     def _neighbour_flow(self, p: np.ndarray, flow: np.ndarray, trusted: np.ndarray) -> np.ndarray:
         """Per point, the median ``flow`` of its ``neighbours`` nearest other trusted points ``(n, 2)``.
@@ -435,14 +449,14 @@ class DeepTracker:
         out = flow.copy()
         if k < 1:
             return out
-        cand = torch.from_numpy(p[pool])
+        cand, cand_flow = torch.from_numpy(p[pool]), flow[pool]
         rows = max(1, (1 << 22) // len(pool))
         for a in range(0, len(p), rows):
             d = torch.cdist(torch.from_numpy(p[a:a + rows]), cand)
             # a point is not its own neighbour
             own = torch.from_numpy(np.arange(a, min(a + rows, len(p)))[:, None] == pool[None, :])
             nn = d.masked_fill_(own, float("inf")).topk(k, largest=False).indices.numpy()
-            out[a:a + rows] = np.median(flow[pool][nn], axis=1)
+            out[a:a + rows] = np.median(cand_flow[nn], axis=1)
         return out
 
     def _deep_any(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None):
