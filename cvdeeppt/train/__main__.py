@@ -38,7 +38,7 @@ def main(argv=None) -> None:
     p.add_argument("--amp", action="store_true", help="bfloat16 autocast for the tower (AMX CPUs, GPUs)")
     p.add_argument("--init", default=None, help="weights file to fine-tune from (same architecture)")
     p.add_argument("--strong-share", type=float, default=d.strong_share,
-                   help="share of synthetic pairs with strong perspective, scale change and darkness")
+                   help="share of synthetic pairs with strong geometry, often dark or motion-blurred")
     args = p.parse_args(argv)
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                          if hasattr(args, f.name)})

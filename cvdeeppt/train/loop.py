@@ -40,7 +40,7 @@ class TrainConfig:
     checkpoint_minutes: float = 5.0   # how often to write the checkpoint
     amp: bool = False                 # bfloat16 autocast for the tower (fast on AMX / AVX512-BF16 CPUs, GPUs)
     init: str | None = None           # start from this weights file (fine-tuning) instead of random weights
-    strong_share: float = 0.0         # share of synthetic pairs with strong perspective, scale and darkness
+    strong_share: float = 0.0         # share of synthetic pairs with strong geometry, often dark or blurred
     extra: dict = field(default_factory=dict)
 
 
