@@ -39,6 +39,8 @@ def main(argv=None) -> None:
     p.add_argument("--init", default=None, help="weights file to fine-tune from (same architecture)")
     p.add_argument("--strong-share", type=float, default=d.strong_share,
                    help="share of synthetic pairs with strong geometry, often dark or motion-blurred")
+    p.add_argument("--leaves", type=int, default=d.leaves,
+                   help="dead-leaves base images (shapes filled with patches of the others) to add")
     args = p.parse_args(argv)
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                          if hasattr(args, f.name)})

@@ -69,8 +69,53 @@ def _procedural(rng: np.random.Generator, size: int = 512) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def base_images(seed: int = 0, n_procedural: int = 12) -> list[np.ndarray]:
-    """Grey uint8 base images: scikit-image's offline samples plus seeded procedural textures."""
+def _dead_leaves(rng: np.random.Generator, textures: list[np.ndarray], size: int = 512) -> np.ndarray:
+    """A dead-leaves image: overlapping ellipses, boxes and polygons of a wide range of sizes, each
+    filled with a shaded flat grey or a rotated, rescaled patch of one of ``textures``."""
+    img = np.full((size, size), rng.uniform(0, 255), np.float32)
+    for _ in range(int(rng.integers(200, 500))):
+        r = float(np.exp(rng.uniform(np.log(3.0), np.log(size / 4))))
+        c = rng.uniform(-r / 2, size + r / 2, 2)
+        x0, y0 = max(int(c[0] - r) - 1, 0), max(int(c[1] - r) - 1, 0)
+        x1, y1 = min(int(c[0] + r) + 2, size), min(int(c[1] + r) + 2, size)
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            continue
+        h, w = y1 - y0, x1 - x0
+        cx, cy = c[0] - x0, c[1] - y0
+        mask = np.zeros((h, w), np.uint8)
+        kind, angle = int(rng.integers(3)), float(rng.uniform(0, 180))
+        if kind == 0:
+            axes = (max(int(r), 1), max(int(r * rng.uniform(0.3, 1.0)), 1))
+            cv2.ellipse(mask, (int(cx), int(cy)), axes, angle, 0, 360, 255, -1, cv2.LINE_AA)
+        else:
+            if kind == 1:
+                corners = cv2.boxPoints(((cx, cy), (2 * r, 2 * r * rng.uniform(0.2, 1.0)), angle))
+            else:
+                t = np.sort(rng.uniform(0, 2 * np.pi, int(rng.integers(3, 8))))
+                rad = r * rng.uniform(0.4, 1.0, t.size)
+                corners = np.stack([cx + rad * np.cos(t), cy + rad * np.sin(t)], 1)
+            cv2.fillPoly(mask, [np.round(corners).astype(np.int32)], 255, cv2.LINE_AA)
+        alpha = mask.astype(np.float32) / 255
+        if rng.random() < 0.4 or not textures:
+            ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+            g = rng.normal(0, 0.4, 2)
+            fill = rng.uniform(0, 255) + g[0] * (xs - cx) + g[1] * (ys - cy)
+        else:
+            tex = textures[int(rng.integers(len(textures)))]
+            s, a = float(np.exp(rng.uniform(np.log(0.4), np.log(2.5)))), rng.uniform(-np.pi, np.pi)
+            tx, ty = rng.uniform(0, tex.shape[1]), rng.uniform(0, tex.shape[0])
+            m = np.array([[s * np.cos(a), -s * np.sin(a), tx], [s * np.sin(a), s * np.cos(a), ty]])
+            fill = cv2.warpAffine(tex, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_REFLECT_101).astype(np.float32)
+            fill = (fill - fill.mean()) * rng.uniform(0.3, 1.5) + rng.uniform(30, 225)
+        patch = img[y0:y1, x0:x1]
+        patch += (fill - patch) * alpha
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def base_images(seed: int = 0, n_procedural: int = 12, n_leaves: int = 0) -> list[np.ndarray]:
+    """Grey uint8 base images: scikit-image's offline samples, seeded procedural textures and
+    ``n_leaves`` seeded dead-leaves images made of patches of the others."""
     import skimage.data
 
     images = []
@@ -86,6 +131,8 @@ def base_images(seed: int = 0, n_procedural: int = 12) -> list[np.ndarray]:
         pass
     rng = np.random.default_rng(seed)
     images += [_procedural(rng) for _ in range(n_procedural)]
+    textures = list(images)
+    images += [_dead_leaves(rng, textures) for _ in range(n_leaves)]
     return images
 
 
@@ -224,8 +271,9 @@ class SyntheticPairs(IterableDataset):
 
     def __init__(self, batch_pairs: int = 12, points: int = 128, size: int = 128, seed: int = 0,
                  start: int = 0, kitti: list | None = None, kitti_share: float = 0.5,
-                 clean: bool = False, strong_share: float = 0.0) -> None:
+                 clean: bool = False, strong_share: float = 0.0, leaves: int = 0) -> None:
         super().__init__()
+        self.leaves = leaves  # dead-leaves base images added to the samples and textures
         self.strong_share = strong_share  # pairs with strong geometry, often dark or smeared by motion
         self.clean = clean  # geometry only: no occluders, highlights or photometric change (for tests)
         self.batch_pairs, self.points, self.size = batch_pairs, points, size
@@ -318,7 +366,7 @@ class SyntheticPairs(IterableDataset):
     def batch(self, index: int) -> PairBatch:
         """The deterministic batch number ``index``."""
         if self._bases is None:
-            self._bases = base_images(self.seed)
+            self._bases = base_images(self.seed, n_leaves=self.leaves)
         rng = np.random.default_rng([self.seed, index])
         pairs = [self._real(rng) if self.kitti and rng.random() < self.kitti_share else self._synthetic(rng)
                  for _ in range(self.batch_pairs)]

@@ -41,6 +41,7 @@ class TrainConfig:
     amp: bool = False                 # bfloat16 autocast for the tower (fast on AMX / AVX512-BF16 CPUs, GPUs)
     init: str | None = None           # start from this weights file (fine-tuning) instead of random weights
     strong_share: float = 0.0         # share of synthetic pairs with strong geometry, often dark or blurred
+    leaves: int = 0                   # dead-leaves base images added to the bundled ones
     extra: dict = field(default_factory=dict)
 
 
@@ -141,7 +142,7 @@ def train(cfg: TrainConfig) -> str:
         opt_state = None
         data = SyntheticPairs(cfg.batch_pairs, cfg.points, cfg.size, seed=cfg.seed * 1000 + stage,
                               start=state["step"], kitti=kitti, kitti_share=cfg.kitti_share,
-                              strong_share=cfg.strong_share)
+                              strong_share=cfg.strong_share, leaves=cfg.leaves)
         loader = DataLoader(data, batch_size=None, num_workers=cfg.workers,
                             persistent_workers=False, prefetch_factor=4 if cfg.workers else None)
         total, budget = cfg.steps[stage - 1], cfg.minutes[stage - 1] * 60

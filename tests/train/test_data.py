@@ -5,14 +5,15 @@ import pytest
 import torch
 
 from cvdeeppt.model import RADIUS
-from cvdeeppt.train.data import HALF_RF, SyntheticPairs, _motion_blur, kitti_pairs, read_kitti_flow
+from cvdeeppt.train.data import HALF_RF, SyntheticPairs, _motion_blur, base_images, kitti_pairs, read_kitti_flow
 
 pytest.importorskip("skimage")
 
 
-@pytest.mark.parametrize("strong_share", [0.0, 1.0])
-def test_truth_is_exact_on_clean_pairs(strong_share):
-    ds = SyntheticPairs(batch_pairs=4, points=200, size=128, seed=3, clean=True, strong_share=strong_share)
+@pytest.mark.parametrize("strong_share, leaves", [(0.0, 0), (1.0, 0), (0.0, 40)])
+def test_truth_is_exact_on_clean_pairs(strong_share, leaves):
+    ds = SyntheticPairs(batch_pairs=4, points=200, size=128, seed=3, clean=True, strong_share=strong_share,
+                        leaves=leaves)
     b = ds.batch(0)
     errs = []
     for i in range(4):
@@ -37,6 +38,20 @@ def test_batches_are_deterministic_and_shaped():
     assert not torch.equal(a.frame_t, c.frame_t)
     assert a.frame_t.shape == (2, 1, 128, 128) and a.query.shape == (2, 16, 2) and a.visible.dtype == torch.bool
     assert 0 <= a.frame_t.min() and a.frame_t.max() <= 255
+
+
+def test_dead_leaves_are_seeded_piecewise_images():
+    plain = base_images(4, n_procedural=2)
+    a, b = base_images(4, n_procedural=2, n_leaves=2), base_images(4, n_procedural=2, n_leaves=2)
+    other = base_images(5, n_procedural=2, n_leaves=2)
+    assert len(a) == len(plain) + 2 and all(np.array_equal(x, y) for x, y in zip(a[:len(plain)], plain))
+    assert all(np.array_equal(x, y) for x, y in zip(a, b)) and not np.array_equal(a[-1], other[-1])
+    for img in a[-2:]:
+        assert img.dtype == np.uint8 and img.shape == (512, 512)
+        edges = cv2.Canny(img, 40, 120) > 0
+        # many occluding shapes: edges everywhere, yet most pixels inside a shape, away from any edge
+        assert 0.02 < edges.mean() < 0.4
+        assert img.std() > 30
 
 
 def _non_translation(b):
