@@ -30,6 +30,8 @@ DEFAULTS = {
     "klt_hypothesis": False,  # also search, at level 0, around where pyramidal Lucas-Kanade went
     "neighbours": 8,          # > 0: also search, at level 0, around the median motion of this many nearest
                               # other points whose first match is trusted (0: off)
+    "fallback": True,         # a point left with a score under score_threshold (status 0) is placed by the
+                              # median motion of its `neighbours` nearest found points (refined by LK)
     "neighbour_pool": 4096,   # at most this many trusted points (evenly subsampled) serve as neighbours
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
@@ -340,7 +342,9 @@ class DeepTracker:
         minimum-eigenvalue measure, returned in ``min_eig``, at least ``min_eig_threshold``) and
         (``fb_check``) tracking back from the result returns within ``fb_check`` px of the point.
         ``win_size``, ``criteria`` and ``min_eig_threshold`` also drive the final Lucas-Kanade
-        refinement (seeded by the deep estimate, see :data:`DEFAULTS`). ``min_eigenvalues`` is
+        refinement (seeded by the deep estimate, see :data:`DEFAULTS`). With ``fallback``, points whose
+        score is under ``score_threshold`` get the median motion of their ``neighbours`` nearest found
+        points (refined by Lucas-Kanade where it agrees) and keep ``found`` False. ``min_eigenvalues`` is
         accepted for callers that ask for ``min_eig``; it is always computed. Bad arguments raise
         :class:`~cvdeeppt.InputError`.
         """
@@ -405,7 +409,24 @@ class DeepTracker:
             back = self._track(next_gray, prev_gray, out[sel], None, max_level, win_size, criteria,
                                min_eig_threshold, fb=False)
             found[sel] &= np.abs(back.points - pts[sel]).max(1) < self.options["fb_check"]
+        if fb and self.options["fallback"]:
+            out[idx] = self._fallback(prev_gray, next_gray, p, out[idx], found[idx], score[idx], win_size,
+                                      criteria, min_eig_threshold)
         return TrackResult(out, found, score, min_eig)
+
+    def _fallback(self, prev_gray, next_gray, p, est, found, sc, win_size, criteria, min_eig_threshold):
+        """Points whose own match scored under ``score_threshold`` (status 0) moved by the median motion
+        of their ``neighbours`` nearest found points, then refined by Lucas-Kanade where it agrees."""
+        low = np.flatnonzero(sc < self.options["score_threshold"])
+        if len(low) == 0 or self.options["neighbours"] < 1 or found.sum() < 2:
+            return est
+        flow = self._neighbour_flow(p, est.astype(np.float64) - p, found)
+        guess = p[low] + flow[low]
+        if self.options["refine"]:
+            guess = self._refine(prev_gray, next_gray, p[low], guess, win_size, criteria, min_eig_threshold)
+        est = est.copy()
+        est[low] = guess.astype(np.float32)
+        return est
 
     def _pair_bytes(self, h: int, w: int) -> int:
         """Bytes of the feature pyramids of two ``h x w`` images (the coarser levels add a third)."""

@@ -40,8 +40,8 @@ def _acc(results, name):
 
 
 @_xfail({
-    "sintel_clean": "measured deep 73.6/77.4 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
-    "sintel_final": "measured deep 73.7/83.3 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    "sintel_clean": "measured deep 74.7/78.2 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    "sintel_final": "measured deep 75.4/86.8 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, name):
     a = _acc(results, name)
@@ -49,8 +49,7 @@ def test_beats_forward_backward_klt_by_10_points(results, name):
 
 
 @_xfail({
-    "sintel_clean": "measured deep 73.6/76.4/77.4 % vs DIS 71.8/76.6/78.9 % at 1/2/3 px, target above DIS",
-    "sintel_final": "measured deep 73.7/79.8/83.3 % vs DIS 71.8/81.5/86.0 % at 1/2/3 px, target above DIS",
+    "sintel_clean": "measured deep 74.7/77.2/78.2 % vs DIS 71.8/76.6/78.9 % at 1/2/3 px, target above DIS",
 })
 def test_beats_dis(results, name):
     a = _acc(results, name)

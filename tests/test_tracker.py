@@ -88,6 +88,29 @@ def test_neighbours_find_points_beyond_their_own_reach(budget):
     assert np.median(err[0]) > 5 and np.quantile(err[8], 0.9) < 0.3, err
 
 
+def test_fallback_places_untrackable_points_by_their_found_neighbours():
+    """Points on a blank patch cannot be matched (status 0); the fallback gives them the motion of the
+    textured points around it, and changes nothing else."""
+    img = textured_image(240, 320)
+    img[80:160, 110:210] = 128
+    shift = np.float32([6.3, -4.6])
+    nxt = cv2.warpAffine(img, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), (320, 240),
+                         borderMode=cv2.BORDER_REFLECT)
+    rng = np.random.default_rng(3)
+    blank = rng.uniform((130, 100), (190, 140), (20, 2)).astype(np.float32)
+    around = np.concatenate([rng.uniform((40, 30), (280, 70), (60, 2)), rng.uniform((40, 170), (280, 210), (60, 2))])
+    pts = np.concatenate([blank, around.astype(np.float32)])
+    on, off = DeepTracker(), DeepTracker(fallback=False)
+    r_on, r_off = on.track(img, nxt, pts, max_level=2), off.track(img, nxt, pts, max_level=2)
+    err_on = np.abs(r_on.points[:20] - (blank + shift)).max(1)
+    err_off = np.abs(r_off.points[:20] - (blank + shift)).max(1)
+    assert not r_on.found[:20].any() and r_on.found[20:].mean() > 0.9
+    assert np.quantile(err_on, 0.9) < 0.1 and np.median(err_off) > 1.0, (err_on, err_off)
+    np.testing.assert_array_equal(r_on.found, r_off.found)
+    np.testing.assert_array_equal(r_on.score, r_off.score)
+    np.testing.assert_array_equal(r_on.points[r_on.found], r_off.points[r_off.found])
+
+
 def test_strip_wise_detection_equals_whole_image():
     img = textured_image(300, 200)
     ref = DeepTracker().trackability(img)
