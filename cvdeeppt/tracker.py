@@ -26,6 +26,8 @@ HALF_RF = RECEPTIVE_FIELD // 2
 DEFAULTS = {
     "score_threshold": 0.75,  # status 0 when the tracking score (sigmoid of the score head) is below
     "fb_check": 1.0,          # > 0: status 0 unless tracking back from the result returns within this (px)
+    "level_step": 2,          # coarse-to-fine searches every this many levels from the top down, then
+                              # level 0 (3, 1, 0 for maxLevel 3); 1: every level
     "keep_initial": True,     # also search around the initial guess at every level below the top
     "klt_hypothesis": False,  # also search, at level 0, around where pyramidal Lucas-Kanade went
     "neighbours": 8,          # > 0: also search, at level 0, around the median motion of this many nearest
@@ -537,13 +539,18 @@ class DeepTracker:
         return est, sc, border
 
     @torch.inference_mode()
+    def _levels(self, top: int) -> list[int]:
+        """The levels coarse-to-fine visits: every ``level_step``-th from ``top`` down, then level 0."""
+        levels = list(range(top, 0, -self.options["level_step"]))
+        return levels + [0]
+
     def _deep_chunk(self, prev_pyr, next_pyr, p, initial, extras, top):
         """Coarse-to-fine search of one chunk of points, and its tracking scores.
 
         ``extras``: further flow hypotheses ``(n, 2)`` searched at level 0.
         """
         flow = initial.copy()
-        for level in range(top, -1, -1):
+        for level in self._levels(top):
             s = 2.0 ** level
             prev_map, next_map = self.features(prev_pyr, level), self.features(next_pyr, level)
             lh, lw, _ = prev_map.shape

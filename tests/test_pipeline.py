@@ -172,9 +172,9 @@ def test_tower_runs_once_per_new_frame(monkeypatch, fb_check):
     tracker = PointTracker(max_points=60, min_points=60, fb_check=fb_check)
     for frame in seq.frames:
         tracker.update(frame)
-    levels = deep.max_level(seq.shape, 3) + 1
+    levels = len(deep._levels(deep.max_level(seq.shape, 3)))  # the levels coarse-to-fine visits
     assert len(calls) <= len(seq) * levels, calls
-    assert len(set(calls)) == levels  # every level's shape, each computed once per frame
+    assert len(set(calls)) == levels  # every visited level's shape, each computed once per frame
 
 
 def test_doc_example_runs():

@@ -111,6 +111,14 @@ def test_fallback_places_untrackable_points_by_their_found_neighbours():
     np.testing.assert_array_equal(r_on.points[r_on.found], r_off.points[r_off.found])
 
 
+def test_coarse_to_fine_visits_every_level_step_th_level_and_computes_only_those(pair, points):
+    assert DeepTracker()._levels(3) == [3, 1, 0] and DeepTracker()._levels(4) == [4, 2, 0]
+    assert DeepTracker(level_step=1)._levels(3) == [3, 2, 1, 0] and DeepTracker(level_step=5)._levels(3) == [3, 0]
+    tracker = DeepTracker(fb_check=0.0)
+    tracker.track(pair[0], pair[1], points, max_level=3)
+    assert sorted(tracker.pyramid(pair[0]).features) == sorted(tracker.pyramid(pair[1]).features) == [0, 1, 3]
+
+
 def test_strip_wise_detection_equals_whole_image():
     img = textured_image(300, 200)
     ref = DeepTracker().trackability(img)
