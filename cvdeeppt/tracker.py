@@ -390,7 +390,10 @@ class DeepTracker:
         p = pts[idx]
         initial = np.zeros_like(p) if guess is None else guess[idx].astype(np.float64) - p
         top = self.max_level((h, w), max_level)
-        est, sc, on_border = self._deep_any(prev_gray, next_gray, p, initial, top, win_size, criteria)
+        # the backward pass of the check (fb False) needs no window around its zero initial guess:
+        # measured, it keeps the same points as well as with one
+        est, sc, on_border = self._deep_any(prev_gray, next_gray, p, initial, top, win_size, criteria,
+                                            keep_initial=fb)
         min_eig = np.zeros(n, np.float32)
         eig = self._min_eig(prev_gray, next_gray, p, win_size, min_eig_threshold)
         min_eig[idx] = eig
@@ -482,17 +485,17 @@ class DeepTracker:
             out[a:a + rows] = np.median(cand_flow[nn], axis=1)
         return out
 
-    def _deep_any(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None):
+    def _deep_any(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None, keep_initial=True):
         """:meth:`_deep`, or :meth:`_deep_blocks` for pairs whose feature pyramids exceed the budget."""
         h, w = prev_gray.shape
-        if self._pair_bytes(h, w) > self.options["feature_budget_mb"] * 2**20:
-            return self._deep_blocks(prev_gray, next_gray, p, initial, top, win_size, criteria, extra)
-        return self._deep(prev_gray, next_gray, p, initial, top, win_size, criteria, extra)
+        deep = self._deep_blocks if self._pair_bytes(h, w) > self.options["feature_budget_mb"] * 2**20 else self._deep
+        return deep(prev_gray, next_gray, p, initial, top, win_size, criteria, extra, keep_initial)
 
-    def _deep(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None):
+    def _deep(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None, keep_initial=True):
         """Deep-PT on whole images: estimates ``(n, 2)``, scores ``(n,)``, peak on the window border ``(n,)``.
 
-        ``extra`` ``(n, 2)``: another flow hypothesis searched at level 0.
+        ``extra`` ``(n, 2)``: another flow hypothesis searched at level 0. ``keep_initial`` False: no
+        window around the initial guess below the top level, whatever the ``keep_initial`` option says.
         """
         extras = [] if extra is None else [extra]
         if self.options["klt_hypothesis"]:
@@ -503,10 +506,11 @@ class DeepTracker:
         for a in range(0, len(p), step):
             b = slice(a, a + step)
             est[b], sc[b], border[b] = self._deep_chunk(prev_pyr, next_pyr, p[b], initial[b],
-                                                        [e[b] for e in extras], top)
+                                                        [e[b] for e in extras], top, keep_initial)
         return est, sc, border
 
-    def _deep_blocks(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None):
+    def _deep_blocks(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None,
+                     keep_initial=True):
         """:meth:`_deep` on crops around blocks of points, for pairs whose features would not fit.
 
         Both images are cut to the same rectangle: the block's points and their initial guesses plus
@@ -534,17 +538,17 @@ class DeepTracker:
             off = np.array([x0, y0], np.float64)
             crop_top = self.max_level((y1 - y0, x1 - x0), top)
             e, s, b = self._deep(prev_gray[y0:y1, x0:x1], next_gray[y0:y1, x0:x1], p[sel] - off, initial[sel],
-                                 crop_top, win_size, criteria, None if extra is None else extra[sel])
+                                 crop_top, win_size, criteria, None if extra is None else extra[sel], keep_initial)
             est[sel], sc[sel], border[sel] = e + off, s, b
         return est, sc, border
 
-    @torch.inference_mode()
     def _levels(self, top: int) -> list[int]:
         """The levels coarse-to-fine visits: every ``level_step``-th from ``top`` down, then level 0."""
         levels = list(range(top, 0, -self.options["level_step"]))
         return levels + [0]
 
-    def _deep_chunk(self, prev_pyr, next_pyr, p, initial, extras, top):
+    @torch.inference_mode()
+    def _deep_chunk(self, prev_pyr, next_pyr, p, initial, extras, top, keep_initial=True):
         """Coarse-to-fine search of one chunk of points, and its tracking scores.
 
         ``extras``: further flow hypotheses ``(n, 2)`` searched at level 0.
@@ -558,7 +562,7 @@ class DeepTracker:
             q = np.stack([np.clip(np.rint(pl[:, 0]), 0, lw - 1), np.clip(np.rint(pl[:, 1]), 0, lh - 1)], 1)
             # hypotheses: the estimate handed down by the coarser level, and the initial guess (so a
             # wrong coarse match cannot pull a slow point away); the higher peak logit wins
-            hyps = [flow] if level == top or not self.options["keep_initial"] else [flow, initial]
+            hyps = [flow] if level == top or not (keep_initial and self.options["keep_initial"]) else [flow, initial]
             if level == 0:
                 hyps += extras
             new, logits = self._search(prev_map, next_map, q, q + hyps[0] / s)

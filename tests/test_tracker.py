@@ -119,6 +119,15 @@ def test_coarse_to_fine_visits_every_level_step_th_level_and_computes_only_those
     assert sorted(tracker.pyramid(pair[0]).features) == sorted(tracker.pyramid(pair[1]).features) == [0, 1, 3]
 
 
+def test_backward_pass_searches_no_initial_window(pair, points, monkeypatch):
+    tracker = DeepTracker(neighbours=0)
+    seen = []
+    chunk = tracker._deep_chunk
+    monkeypatch.setattr(tracker, "_deep_chunk", lambda *a: seen.append(a[-1]) or chunk(*a))
+    tracker.track(pair[0], pair[1], points, max_level=1)
+    assert seen == [True, False]  # forward with the initial-guess window, backward without
+
+
 def test_strip_wise_detection_equals_whole_image():
     img = textured_image(300, 200)
     ref = DeepTracker().trackability(img)
