@@ -34,6 +34,8 @@ DEFAULTS = {
                               # other points whose first match is trusted (0: off)
     "fallback": True,         # a point left with a score under score_threshold (status 0) is placed by the
                               # median motion of its `neighbours` nearest found points (refined by LK)
+    "fallback_spread": 4.0,   # ... only where those neighbours agree: the median of their flows' distances
+                              # (larger coordinate) from their median flow is at most this (px)
     "neighbour_pool": 4096,   # at most this many trusted points (evenly subsampled) serve as neighbours
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
@@ -421,11 +423,15 @@ class DeepTracker:
 
     def _fallback(self, prev_gray, next_gray, p, est, found, sc, win_size, criteria, min_eig_threshold):
         """Points whose own match scored under ``score_threshold`` (status 0) moved by the median motion
-        of their ``neighbours`` nearest found points, then refined by Lucas-Kanade where it agrees."""
+        of their ``neighbours`` nearest found points where those agree (``fallback_spread``), then
+        refined by Lucas-Kanade where it agrees."""
         low = np.flatnonzero(sc < self.options["score_threshold"])
         if len(low) == 0 or self.options["neighbours"] < 1 or found.sum() < 2:
             return est
-        flow = self._neighbour_flow(p, est.astype(np.float64) - p, found)
+        flow, spread = self._neighbour_flow(p, est.astype(np.float64) - p, found, with_spread=True)
+        low = low[spread[low] <= self.options["fallback_spread"]]
+        if len(low) == 0:
+            return est
         guess = p[low] + flow[low]
         if self.options["refine"]:
             guess = self._refine(prev_gray, next_gray, p[low], guess, win_size, criteria, min_eig_threshold)
@@ -460,21 +466,23 @@ class DeepTracker:
         est[sub], sc[sub], on_border[sub] = e2[won], s2[won], b2[won]
         return est, sc, on_border
 
-    def _neighbour_flow(self, p: np.ndarray, flow: np.ndarray, trusted: np.ndarray) -> np.ndarray:
+    def _neighbour_flow(self, p: np.ndarray, flow: np.ndarray, trusted: np.ndarray, with_spread: bool = False):
         """Per point, the median ``flow`` of its ``neighbours`` nearest other trusted points ``(n, 2)``.
 
         Points with no other trusted point keep their own flow. At most ``neighbour_pool`` trusted
         points (evenly subsampled) are candidates, and distances are computed in blocks, so the cost
-        stays linear in the number of points.
+        stays linear in the number of points. ``with_spread``: also return how far those neighbours'
+        flows are from that median ``(n,)`` (the median over them of the larger coordinate's
+        difference, px; infinite where there is no neighbour).
         """
         pool = np.flatnonzero(trusted)
         cap = self.options["neighbour_pool"]
         if len(pool) > cap:
             pool = pool[np.linspace(0, len(pool) - 1, cap).round().astype(np.int64)]
         k = min(self.options["neighbours"], len(pool) - 1)
-        out = flow.copy()
+        out, spread = flow.copy(), np.full(len(p), np.inf)
         if k < 1:
-            return out
+            return (out, spread) if with_spread else out
         cand, cand_flow = torch.from_numpy(p[pool]), flow[pool]
         rows = max(1, (1 << 22) // len(pool))
         for a in range(0, len(p), rows):
@@ -482,8 +490,10 @@ class DeepTracker:
             # a point is not its own neighbour
             own = torch.from_numpy(np.arange(a, min(a + rows, len(p)))[:, None] == pool[None, :])
             nn = d.masked_fill_(own, float("inf")).topk(k, largest=False).indices.numpy()
-            out[a:a + rows] = np.median(cand_flow[nn], axis=1)
-        return out
+            near = cand_flow[nn]  # (rows, k, 2)
+            out[a:a + rows] = np.median(near, axis=1)
+            spread[a:a + rows] = np.median(np.abs(near - out[a:a + rows, None]).max(2), axis=1)
+        return (out, spread) if with_spread else out
 
     def _deep_any(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None, keep_initial=True):
         """:meth:`_deep`, or :meth:`_deep_blocks` for pairs whose feature pyramids exceed the budget."""

@@ -64,6 +64,10 @@ def test_neighbour_flow_is_the_median_of_the_nearest_trusted_others():
     np.testing.assert_array_equal(out[3], [2, 2])    # neighbours 2, 1, 0
     np.testing.assert_array_equal(out[5], [3, 3])    # untrusted point 5 is nobody's neighbour
     assert tr._neighbour_flow(p, flow, np.eye(6, dtype=bool)[0]).tolist() == flow.tolist()  # no other
+    med, spread = tr._neighbour_flow(p, flow, trusted, with_spread=True)
+    np.testing.assert_array_equal(med, out)
+    assert spread[0] == 1.0 and spread[3] == 1.0  # |(2,2)-(3,3)|, 0, |(50,50)-(3,3)|: median 1
+    assert np.isinf(tr._neighbour_flow(p, flow, np.eye(6, dtype=bool)[0], with_spread=True)[1]).all()
     capped = DeepTracker(neighbours=1, neighbour_pool=2)._neighbour_flow(p, flow, trusted)
     np.testing.assert_array_equal(capped[1], flow[0])  # pool: points 0 and 4 (evenly subsampled)
 
@@ -106,6 +110,13 @@ def test_fallback_places_untrackable_points_by_their_found_neighbours():
     err_off = np.abs(r_off.points[:20] - (blank + shift)).max(1)
     assert not r_on.found[:20].any() and r_on.found[20:].mean() > 0.9
     assert np.quantile(err_on, 0.9) < 0.1 and np.median(err_off) > 1.0, (err_on, err_off)
+    # neighbours that disagree (spread above fallback_spread) place nobody
+    strict = DeepTracker(fallback_spread=0.0)
+    flow, spread = strict._neighbour_flow(pts.astype(np.float64), (r_on.points - pts).astype(np.float64),
+                                          r_on.found, with_spread=True)
+    r_strict = strict.track(img, nxt, pts, max_level=2)
+    moved = spread[:20] <= 0.0
+    np.testing.assert_array_equal(r_strict.points[:20][~moved], r_off.points[:20][~moved])
     np.testing.assert_array_equal(r_on.found, r_off.found)
     np.testing.assert_array_equal(r_on.score, r_off.score)
     np.testing.assert_array_equal(r_on.points[r_on.found], r_off.points[r_off.found])
