@@ -244,8 +244,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         float32, the shape of ``prevPts``. Points that are not finite or lie outside the image (huge
         coordinates included) come back as given with status 0; so do points whose initial guess is
         not finite. A point whose own match scored under 0.75 (status 0) is placed by the median motion
-        of its 8 nearest found points, refined by Lucas-Kanade where that agrees (the tracker's
-        ``fallback``): a best guess, still with status 0.
+        of its 8 nearest found points where those agree within 4 px, refined by Lucas-Kanade where
+        that agrees (the tracker's ``fallback``): a best guess, still with status 0.
     status : ndarray
         ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
         window, its tracking score at least 0.75, its patch textured as cv2's ``minEigThreshold`` rule

@@ -346,9 +346,10 @@ class DeepTracker:
         minimum-eigenvalue measure, returned in ``min_eig``, at least ``min_eig_threshold``) and
         (``fb_check``) tracking back from the result returns within ``fb_check`` px of the point.
         ``win_size``, ``criteria`` and ``min_eig_threshold`` also drive the final Lucas-Kanade
-        refinement (seeded by the deep estimate, see :data:`DEFAULTS`). With ``fallback``, points whose
-        score is under ``score_threshold`` get the median motion of their ``neighbours`` nearest found
-        points (refined by Lucas-Kanade where it agrees) and keep ``found`` False. ``min_eigenvalues`` is
+        refinement (seeded by the deep estimate, see :data:`DEFAULTS`). With ``fallback`` (and
+        ``neighbours`` > 0), points whose score is under ``score_threshold`` get the median motion of
+        their ``neighbours`` nearest found points where those agree within ``fallback_spread``
+        (refined by Lucas-Kanade where it agrees) and keep ``found`` False. ``min_eigenvalues`` is
         accepted for callers that ask for ``min_eig``; it is always computed. Bad arguments raise
         :class:`~cvdeeppt.InputError`.
         """
@@ -428,11 +429,12 @@ class DeepTracker:
         low = np.flatnonzero(sc < self.options["score_threshold"])
         if len(low) == 0 or self.options["neighbours"] < 1 or found.sum() < 2:
             return est
-        flow, spread = self._neighbour_flow(p, est.astype(np.float64) - p, found, with_spread=True)
-        low = low[spread[low] <= self.options["fallback_spread"]]
+        flow, spread = self._neighbour_flow(p, est.astype(np.float64) - p, found, with_spread=True, at=low)
+        agree = spread <= self.options["fallback_spread"]
+        low, flow = low[agree], flow[agree]
         if len(low) == 0:
             return est
-        guess = p[low] + flow[low]
+        guess = p[low] + flow
         if self.options["refine"]:
             guess = self._refine(prev_gray, next_gray, p[low], guess, win_size, criteria, min_eig_threshold)
         est = est.copy()
@@ -466,33 +468,38 @@ class DeepTracker:
         est[sub], sc[sub], on_border[sub] = e2[won], s2[won], b2[won]
         return est, sc, on_border
 
-    def _neighbour_flow(self, p: np.ndarray, flow: np.ndarray, trusted: np.ndarray, with_spread: bool = False):
+    def _neighbour_flow(self, p: np.ndarray, flow: np.ndarray, trusted: np.ndarray, with_spread: bool = False,
+                        at: np.ndarray | None = None):
         """Per point, the median ``flow`` of its ``neighbours`` nearest other trusted points ``(n, 2)``.
 
         Points with no other trusted point keep their own flow. At most ``neighbour_pool`` trusted
         points (evenly subsampled) are candidates, and distances are computed in blocks, so the cost
         stays linear in the number of points. ``with_spread``: also return how far those neighbours'
         flows are from that median ``(n,)`` (the median over them of the larger coordinate's
-        difference, px; infinite where there is no neighbour).
+        difference, px; infinite where fewer than 3 neighbours can agree). ``at``: only for the
+        points of these indices (the outputs have their length).
         """
         pool = np.flatnonzero(trusted)
         cap = self.options["neighbour_pool"]
         if len(pool) > cap:
             pool = pool[np.linspace(0, len(pool) - 1, cap).round().astype(np.int64)]
         k = min(self.options["neighbours"], len(pool) - 1)
-        out, spread = flow.copy(), np.full(len(p), np.inf)
+        at = np.arange(len(p)) if at is None else np.asarray(at)
+        out, spread = flow[at].copy(), np.full(len(at), np.inf)
         if k < 1:
             return (out, spread) if with_spread else out
         cand, cand_flow = torch.from_numpy(p[pool]), flow[pool]
         rows = max(1, (1 << 22) // len(pool))
-        for a in range(0, len(p), rows):
-            d = torch.cdist(torch.from_numpy(p[a:a + rows]), cand)
+        for a in range(0, len(at), rows):
+            block = at[a:a + rows]
+            d = torch.cdist(torch.from_numpy(p[block]), cand)
             # a point is not its own neighbour
-            own = torch.from_numpy(np.arange(a, min(a + rows, len(p)))[:, None] == pool[None, :])
+            own = torch.from_numpy(block[:, None] == pool[None, :])
             nn = d.masked_fill_(own, float("inf")).topk(k, largest=False).indices.numpy()
             near = cand_flow[nn]  # (rows, k, 2)
             out[a:a + rows] = np.median(near, axis=1)
-            spread[a:a + rows] = np.median(np.abs(near - out[a:a + rows, None]).max(2), axis=1)
+            if k >= 3:
+                spread[a:a + rows] = np.median(np.abs(near - out[a:a + rows, None]).max(2), axis=1)
         return (out, spread) if with_spread else out
 
     def _deep_any(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None, keep_initial=True):
@@ -561,7 +568,8 @@ class DeepTracker:
     def _deep_chunk(self, prev_pyr, next_pyr, p, initial, extras, top, keep_initial=True):
         """Coarse-to-fine search of one chunk of points, and its tracking scores.
 
-        ``extras``: further flow hypotheses ``(n, 2)`` searched at level 0.
+        ``extras``: further flow hypotheses ``(n, 2)`` searched at level 0. ``keep_initial`` False: no
+        window around ``initial`` below the top level (whatever the option says).
         """
         flow = initial.copy()
         for level in self._levels(top):

@@ -38,7 +38,8 @@ def test_point_chunks_equal_one_batch(pair, points):
     np.testing.assert_allclose(out.score, ref.score, atol=1e-6)
 
 
-def test_blocks_on_crops_equal_whole_images(pair, points):
+@pytest.mark.parametrize("max_level", [1, 3])
+def test_blocks_on_crops_equal_whole_images(pair, points, max_level):
     """A budget far below this pair's features forces crops; every crop holds the search's reach."""
     whole = DeepTracker()
     blocks = DeepTracker(feature_budget_mb=1)
@@ -46,7 +47,8 @@ def test_blocks_on_crops_equal_whole_images(pair, points):
     assert blocks._pair_bytes(h, w) > 2**20  # the block path really runs
     guess = points + np.float32([3.0, -2.0])
     for kw in ({}, {"guess": guess}):
-        ref, out = _track(whole, pair, points, **kw), _track(blocks, pair, points, **kw)
+        ref = whole.track(*pair, points, max_level=max_level, **kw)
+        out = blocks.track(*pair, points, max_level=max_level, **kw)
         # the tower on a crop rounds a few features differently (bf16); the final Lucas-Kanade step
         # may then stop one iteration apart (its eps is 0.01 px)
         np.testing.assert_allclose(out.points, ref.points, atol=1e-3)
@@ -68,6 +70,11 @@ def test_neighbour_flow_is_the_median_of_the_nearest_trusted_others():
     np.testing.assert_array_equal(med, out)
     assert spread[0] == 1.0 and spread[3] == 1.0  # |(2,2)-(3,3)|, 0, |(50,50)-(3,3)|: median 1
     assert np.isinf(tr._neighbour_flow(p, flow, np.eye(6, dtype=bool)[0], with_spread=True)[1]).all()
+    sub_med, sub_spread = tr._neighbour_flow(p, flow, trusted, with_spread=True, at=np.array([5, 0]))
+    np.testing.assert_array_equal(sub_med, med[[5, 0]])
+    np.testing.assert_array_equal(sub_spread, spread[[5, 0]])
+    # fewer than 3 neighbours cannot agree
+    assert np.isinf(DeepTracker(neighbours=2)._neighbour_flow(p, flow, trusted, with_spread=True)[1]).all()
     capped = DeepTracker(neighbours=1, neighbour_pool=2)._neighbour_flow(p, flow, trusted)
     np.testing.assert_array_equal(capped[1], flow[0])  # pool: points 0 and 4 (evenly subsampled)
 
@@ -119,7 +126,8 @@ def test_fallback_places_untrackable_points_by_their_found_neighbours():
     np.testing.assert_array_equal(r_strict.points[:20][~moved], r_off.points[:20][~moved])
     np.testing.assert_array_equal(r_on.found, r_off.found)
     np.testing.assert_array_equal(r_on.score, r_off.score)
-    np.testing.assert_array_equal(r_on.points[r_on.found], r_off.points[r_off.found])
+    kept = r_on.score >= on.options["score_threshold"]  # found or not: their own match stands
+    np.testing.assert_array_equal(r_on.points[kept], r_off.points[kept])
 
 
 def test_coarse_to_fine_visits_every_level_step_th_level_and_computes_only_those(pair, points):
@@ -137,6 +145,15 @@ def test_backward_pass_searches_no_initial_window(pair, points, monkeypatch):
     monkeypatch.setattr(tracker, "_deep_chunk", lambda *a: seen.append(a[-1]) or chunk(*a))
     tracker.track(pair[0], pair[1], points, max_level=1)
     assert seen == [True, False]  # forward with the initial-guess window, backward without
+    # and without it, each visited level searches one window per point chunk
+    prev_pyr, next_pyr = tracker.pyramid(pair[0]), tracker.pyramid(pair[1])
+    p = points.astype(np.float64)
+    search, calls = tracker._search, []
+    monkeypatch.setattr(tracker, "_search", lambda *a: calls.append(1) or search(*a))
+    for keep, more in ((False, False), (True, True)):
+        calls.clear()
+        chunk(prev_pyr, next_pyr, p, np.zeros_like(p), [], 3, keep)
+        assert (len(calls) > len(tracker._levels(3))) == more, calls
 
 
 def test_strip_wise_detection_equals_whole_image():
