@@ -76,7 +76,7 @@ def test_init_fine_tunes_from_a_weights_file(tmp_path):
     main(["--out", str(tmp_path / "a"), "--steps", "1,1,1"] + base)
     start = tmp_path / "a" / "deeppt.pt"
     main(["--out", str(tmp_path / "b"), "--steps", "1,1,1", "--lr", "0,0,0", "--amp", "--init", str(start),
-          "--strong-share", "0.5"] + base)
+          "--strong-share", "0.5", "--leaves", "2"] + base)
     a = torch.load(start, weights_only=True)["state_dict"]
     b = torch.load(tmp_path / "b" / "deeppt.pt", weights_only=True)["state_dict"]
     # with a zero learning rate only batch-norm statistics move: every learned tensor is the start's
@@ -84,6 +84,7 @@ def test_init_fine_tunes_from_a_weights_file(tmp_path):
     assert learned and all(torch.equal(a[k], b[k]) for k in learned)
     summary = json.loads(open(tmp_path / "b" / "summary.json").read())
     assert summary["config"]["init"] == str(start) and summary["config"]["amp"] is True
+    assert summary["config"]["leaves"] == 2
 
 
 def test_init_with_another_architecture_names_the_argument(tmp_path):
