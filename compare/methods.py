@@ -20,10 +20,11 @@ klt_fb
     ``klt`` plus the backward pass of OpenCV's ``samples/python/lk_track.py``:
     ``d = abs(p0 - p0r).reshape(-1, 2).max(-1)``, ``status = st & (d < 1)``; positions are the
     forward ones. This is the baseline the paper compared against.
-deep_raw, deep_c2f
+deep_raw, deep_c2f, deep_own
     Ablations of ``deep`` (through :class:`cvdeeppt.DeepTracker`, the same weights): ``deep_raw``
     without the final Lucas-Kanade refinement (the score map's quadratic peak fit only);
-    ``deep_c2f`` with plain coarse-to-fine search (no second window around the initial guess).
+    ``deep_c2f`` with plain coarse-to-fine search (no second window around the initial guess);
+    ``deep_own`` without the fallback (status-0 points stay where their own match went).
     Not run unless asked for with ``--methods``.
 dis
     ``cv2.DISOpticalFlow`` (preset MEDIUM) dense flow on the gray images, sampled bilinearly at the
@@ -51,7 +52,7 @@ LK_PARAMS = dict(
 )
 
 #: Method names in the order they are run and reported.
-METHOD_NAMES = ("deep", "deep_raw", "deep_c2f", "klt", "klt_fb", "dis")
+METHOD_NAMES = ("deep", "deep_raw", "deep_c2f", "deep_own", "klt", "klt_fb", "dis")
 #: What runs when ``--methods`` is not given.
 DEFAULT_METHODS = ("deep", "klt", "klt_fb", "dis")
 
@@ -154,7 +155,7 @@ def track_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     return np.asarray(p1, np.float32).reshape(-1, 2), np.asarray(st).reshape(-1).astype(bool), dt
 
 
-_ABLATIONS = {"deep_raw": dict(refine=False), "deep_c2f": dict(keep_initial=False)}
+_ABLATIONS = {"deep_raw": dict(refine=False), "deep_c2f": dict(keep_initial=False), "deep_own": dict(fallback=False)}
 _ABLATION_TRACKERS: Dict[str, object] = {}
 
 
@@ -178,7 +179,7 @@ def _track_ablation(name: str) -> Callable[..., Result]:
 
 
 _METHODS: Dict[str, Callable[..., Result]] = {
-    "deep": track_deep, "deep_raw": _track_ablation("deep_raw"), "deep_c2f": _track_ablation("deep_c2f"),
+    "deep": track_deep, **{name: _track_ablation(name) for name in _ABLATIONS},
     "klt": track_klt, "klt_fb": track_klt_fb, "dis": track_dis}
 
 

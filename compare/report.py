@@ -305,7 +305,8 @@ def write_outputs(results: Sequence[DatasetResult], run_info: Dict, out: Path | 
            "status 1; *1 px (kept)* = 1 px accuracy of the kept points; time = wall time of one call (all points of "
            "one pair). MIS: back-projection error = distance between a point and its tracked position mapped back "
            "through the ground-truth homography; mean ± std over the kept points, inliers over all points. MIS tracks: "
-           "annotated tracks started at their first visible frame and tracked frame to frame; accuracy over the visible "
+           "annotated tracks started at their first visible frame and tracked frame to frame; accuracy over the "
+           "visible "
            "annotated frames, survival = share of tracks never marked lost.",
            "",
            "Rows in *italics* are the paper's published numbers (Parchami & Sayed), measured on the real KITTI 2015 "

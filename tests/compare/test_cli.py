@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 
 import compare.methods as methods_mod
@@ -176,3 +177,24 @@ def test_shared_kitti_numbers_are_sane(tmp_path):
     assert k["klt_fb"]["n_points"] >= 500
     assert 0.65 <= k["klt_fb"]["acc3"] <= 0.85
     assert k["klt_fb"]["acc3"] == k["klt"]["acc3"] and k["klt_fb"]["kept"] < k["klt"]["kept"]
+
+
+@needs_deep
+def test_deep_ablations_differ_from_deep_only_where_they_should():
+    """Each ablation is deep with one part off: the same statuses (deep_own: the same positions of
+    status-1 points, too), answers of the same layout."""
+    from compare.methods import get_method
+    from tests.conftest import textured_image
+
+    img = textured_image(160, 240)
+    img[50:110, 80:160] = 128  # a blank patch: low scores there, so the fallback has work
+    nxt = cv2.warpAffine(img, np.float32([[1, 0, 4.3], [0, 1, -2.6]]), (240, 160), borderMode=cv2.BORDER_REFLECT)
+    pts = np.random.default_rng(0).uniform(20, 140, (80, 1, 2)).astype(np.float32)
+    ref, st, _ = get_method("deep")(img, nxt, pts)
+    for name in ("deep_raw", "deep_c2f", "deep_own"):
+        p, s, dt = get_method(name)(img, nxt, pts)
+        assert p.shape == ref.shape and p.dtype == np.float32 and s.dtype == bool and dt > 0
+    own, st_own, _ = get_method("deep_own")(img, nxt, pts)
+    np.testing.assert_array_equal(st_own, st)
+    np.testing.assert_array_equal(own[st], ref[st])
+    assert (np.abs(own - ref).max(1) > 0.5).any()  # the fallback moved some status-0 points
