@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from .benchmark import evaluate, load_methods
 from .datasets import DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, write_default
-from .methods import DEFAULT_METHODS, METHOD_NAMES
+from .methods import DEFAULT_METHODS, METHOD_NAMES, MethodUnavailable, set_deep_weights
 from .report import markdown_tables, write_outputs
 
 __all__ = ["main", "build_parser", "DEFAULT_POINTS", "DEFAULT_POINTS_EMBEDDED"]
@@ -72,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="HPatches sequence folder or a folder of sequences")
     p.add_argument("--methods", type=_methods_arg, default=list(DEFAULT_METHODS),
                    help=f"comma-separated, from {','.join(METHOD_NAMES)} (default: {','.join(DEFAULT_METHODS)})")
+    p.add_argument("--weights", metavar="FILE", default=None,
+                   help="Deep-PT weights file (deeppt.pt from python -m cvdeeppt.train) for deep and its ablations "
+                        "(default: the packaged weights)")
     p.add_argument("--max-motion", type=float, default=18.0, metavar="PX",
                    help="bound of the small-motion subset (default 18 px, the paper's training range)")
     p.add_argument("--points", type=int, default=None, metavar="N",
@@ -137,6 +140,15 @@ def _run(args, argv) -> int:
         _log.error("--seed must be 0 or more, got %d", args.seed)
         return 2
     points = args.points or (DEFAULT_POINTS if given else DEFAULT_POINTS_EMBEDDED)
+    weights = None
+    if any(m.startswith("deep") for m in args.methods):
+        try:
+            weights = set_deep_weights(args.weights)
+        except MethodUnavailable:
+            weights = None  # load_methods reports it
+        except Exception as e:  # a file that is not a Deep-PT weights file: say so, run nothing
+            _log.error("--weights %s: %s", args.weights, e)
+            return 2
     methods, unavailable = load_methods(args.methods)
     if not methods:
         _log.error("no method can run (%s)", "; ".join(unavailable.values()))
@@ -159,6 +171,7 @@ def _run(args, argv) -> int:
         "methods": [m for m in methods if m not in failed],
         "unavailable": unavailable,
         "failed": failed,
+        "deep_weights": weights,
         "points": points, "seed": args.seed, "max_motion": args.max_motion, "kitti_gt": args.kitti_gt,
         "datasets": [{"name": d.name, "root": "(generated)" if not given else str(d.root), "items": len(d.items)}
                      for d in datasets],

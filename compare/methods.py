@@ -33,7 +33,8 @@ dis
 from __future__ import annotations
 
 import time
-from typing import Callable, Dict, Tuple
+from pathlib import Path
+from typing import Callable, Dict, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -148,7 +149,7 @@ def track_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     pts = _check_pts(pts)
     g0, g1 = to_gray(prev), to_gray(next)
     t0 = time.perf_counter()
-    p1, st, _ = fn(g0, g1, pts, None, **LK_PARAMS)
+    p1, st, _ = fn(g0, g1, pts, None, **LK_PARAMS, model=_DEEP_MODEL["model"])
     dt = time.perf_counter() - t0
     if p1 is None:  # cv2's answer for empty input
         return np.zeros((0, 2), np.float32), np.zeros(0, bool), dt
@@ -157,6 +158,30 @@ def track_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
 
 _ABLATIONS = {"deep_raw": dict(refine=False), "deep_c2f": dict(keep_initial=False), "deep_own": dict(fallback=False)}
 _ABLATION_TRACKERS: Dict[str, object] = {}
+# the weights of deep and its ablations: the packaged ones, or a file given to set_deep_weights
+_DEEP_MODEL: Dict[str, object] = {"model": "deeppt", "path": None, "sha256": None}
+
+
+def set_deep_weights(path: Optional[str]) -> Dict[str, Optional[str]]:
+    """Use the weights file ``path`` (written by ``python -m cvdeeppt.train``) for ``deep`` and its
+    ablations; ``None``: the packaged weights. Returns ``{"path", "sha256"}`` of what is used.
+
+    Raises ``cvdeeppt.WeightsError`` for a file that is not a Deep-PT weights file, and
+    :class:`MethodUnavailable` when cvdeeppt does not import.
+    """
+    _import_deep()
+    import hashlib
+
+    from cvdeeppt.weights import WEIGHTS, load_pretrained
+
+    if path is None:
+        _DEEP_MODEL.update(model="deeppt", path=None, sha256=WEIGHTS["deeppt"][1])
+    else:
+        model = load_pretrained(path=path)
+        digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        _DEEP_MODEL.update(model=model, path=str(path), sha256=digest)
+    _ABLATION_TRACKERS.clear()
+    return {"path": _DEEP_MODEL["path"], "sha256": _DEEP_MODEL["sha256"]}
 
 
 def _track_ablation(name: str) -> Callable[..., Result]:
@@ -165,7 +190,7 @@ def _track_ablation(name: str) -> Callable[..., Result]:
         import cvdeeppt
 
         if name not in _ABLATION_TRACKERS:
-            _ABLATION_TRACKERS[name] = cvdeeppt.DeepTracker("deeppt", **_ABLATIONS[name])
+            _ABLATION_TRACKERS[name] = cvdeeppt.DeepTracker(_DEEP_MODEL["model"], **_ABLATIONS[name])
         tracker = _ABLATION_TRACKERS[name]
         pts = _check_pts(pts)
         g0, g1 = to_gray(prev), to_gray(next)

@@ -198,3 +198,39 @@ def test_deep_ablations_differ_from_deep_only_where_they_should():
     np.testing.assert_array_equal(st_own, st)
     np.testing.assert_array_equal(own[st], ref[st])
     assert (np.abs(own - ref).max(1) > 0.5).any()  # the fallback moved some status-0 points
+
+
+@needs_deep
+def test_weights_file_is_used_and_recorded(tmp_path, chairs_root):
+    import hashlib
+
+    import torch
+
+    from cvdeeppt.weights import load_pretrained
+
+    model = load_pretrained()
+    same, other = tmp_path / "same.pt", tmp_path / "other.pt"
+    torch.save({"config": model.config, "state_dict": model.state_dict()}, same)
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    first = [k for k in state if k.startswith("tower") and k.endswith("weight")][0]
+    state[first] = torch.randn(state[first].shape, generator=torch.Generator().manual_seed(0))  # another tower
+    torch.save({"config": model.config, "state_dict": state}, other)
+    runs = {}
+    for name, extra in (("packaged", []), ("same", ["--weights", str(same)]), ("other", ["--weights", str(other)])):
+        out = tmp_path / name
+        assert main(["--chairs", str(chairs_root), "--methods", "deep,deep_own", "--points", "40",
+                     "--out", str(out), "--no-progress"] + extra) == 0
+        runs[name] = (_results(out)["chairs"]["all"], json.loads((out / "run.json").read_text())["deep_weights"])
+    assert runs["same"][1] == {"path": str(same), "sha256": hashlib.sha256(same.read_bytes()).hexdigest()}
+    assert runs["packaged"][1]["path"] is None
+    for m in ("deep", "deep_own"):
+        assert runs["same"][0][m]["acc1"] == runs["packaged"][0][m]["acc1"]
+        assert runs["other"][0][m]["median_epe"] != runs["packaged"][0][m]["median_epe"]
+
+
+def test_bad_weights_file_names_the_argument(tmp_path, chairs_root, capsys):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a weights file")
+    assert main(["--chairs", str(chairs_root), "--methods", "deep", "--weights", str(bad),
+                 "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    assert "--weights" in capsys.readouterr().err
