@@ -149,6 +149,14 @@ def _run(args, argv) -> int:
         except Exception as e:  # a file that is not a Deep-PT weights file: say so, run nothing
             _log.error("--weights %s: %s", args.weights, e)
             return 2
+    try:
+        return _run_with(args, argv, t0, given, points, weights)
+    finally:
+        if weights is not None and weights["path"] is not None:
+            set_deep_weights(None)  # later callers of compare.methods get the packaged weights again
+
+
+def _run_with(args, argv, t0, given, points, weights) -> int:
     methods, unavailable = load_methods(args.methods)
     if not methods:
         _log.error("no method can run (%s)", "; ".join(unavailable.values()))

@@ -223,6 +223,9 @@ def test_weights_file_is_used_and_recorded(tmp_path, chairs_root):
         runs[name] = (_results(out)["chairs"]["all"], json.loads((out / "run.json").read_text())["deep_weights"])
     assert runs["same"][1] == {"path": str(same), "sha256": hashlib.sha256(same.read_bytes()).hexdigest()}
     assert runs["packaged"][1]["path"] is None
+    from compare.methods import _DEEP_MODEL
+
+    assert _DEEP_MODEL["model"] == "deeppt"  # the run gave the packaged weights back
     for m in ("deep", "deep_own"):
         assert runs["same"][0][m]["acc1"] == runs["packaged"][0][m]["acc1"]
         assert runs["other"][0][m]["median_epe"] != runs["packaged"][0][m]["median_epe"]
