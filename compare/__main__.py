@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", type=_methods_arg, default=list(DEFAULT_METHODS),
                    help=f"comma-separated, from {','.join(METHOD_NAMES)} (default: {','.join(DEFAULT_METHODS)})")
     p.add_argument("--weights", metavar="FILE", default=None,
-                   help="Deep-PT weights file (deeppt.pt from python -m cvdeeppt.train) for deep and its ablations "
+                   help="Deep-PT weights file (deeppt.pt from python -m cvdeeppt.train) for deep and its variants "
                         "(default: the packaged weights)")
     p.add_argument("--max-motion", type=float, default=18.0, metavar="PX",
                    help="bound of the small-motion subset (default 18 px, the paper's training range)")

@@ -20,10 +20,12 @@ klt_fb
     ``klt`` plus the backward pass of OpenCV's ``samples/python/lk_track.py``:
     ``d = abs(p0 - p0r).reshape(-1, 2).max(-1)``, ``status = st & (d < 1)``; positions are the
     forward ones. This is the baseline the paper compared against.
-deep_raw, deep_c2f, deep_own
-    Ablations of ``deep`` (through :class:`cvdeeppt.DeepTracker`, the same weights): ``deep_raw``
+deep_raw, deep_init, deep_own
+    Variants of ``deep`` with one part changed (through :class:`cvdeeppt.DeepTracker`, the same
+    weights): ``deep_raw``
     without the final Lucas-Kanade refinement (the score map's quadratic peak fit only);
-    ``deep_c2f`` with plain coarse-to-fine search (no second window around the initial guess);
+    ``deep_init`` with a second search window around the initial guess at every level below the top
+    (``keep_initial=True``, off by default);
     ``deep_own`` without the fallback (status-0 points stay where their own match went).
     Not run unless asked for with ``--methods``.
 dis
@@ -53,7 +55,7 @@ LK_PARAMS = dict(
 )
 
 #: Method names in the order they are run and reported.
-METHOD_NAMES = ("deep", "deep_raw", "deep_c2f", "deep_own", "klt", "klt_fb", "dis")
+METHOD_NAMES = ("deep", "deep_raw", "deep_init", "deep_own", "klt", "klt_fb", "dis")
 #: What runs when ``--methods`` is not given.
 DEFAULT_METHODS = ("deep", "klt", "klt_fb", "dis")
 
@@ -156,15 +158,15 @@ def track_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     return np.asarray(p1, np.float32).reshape(-1, 2), np.asarray(st).reshape(-1).astype(bool), dt
 
 
-_ABLATIONS = {"deep_raw": dict(refine=False), "deep_c2f": dict(keep_initial=False), "deep_own": dict(fallback=False)}
+_ABLATIONS = {"deep_raw": dict(refine=False), "deep_init": dict(keep_initial=True), "deep_own": dict(fallback=False)}
 _ABLATION_TRACKERS: Dict[str, object] = {}
-# the weights of deep and its ablations: the packaged ones, or a file given to set_deep_weights
+# the weights of deep and its variants: the packaged ones, or a file given to set_deep_weights
 _DEEP_MODEL: Dict[str, object] = {"model": "deeppt", "path": None, "sha256": None}
 
 
 def set_deep_weights(path: Optional[str]) -> Dict[str, Optional[str]]:
     """Use the weights file ``path`` (written by ``python -m cvdeeppt.train``) for ``deep`` and its
-    ablations; ``None``: the packaged weights. Returns ``{"path", "sha256"}`` of what is used.
+    variants; ``None``: the packaged weights. Returns ``{"path", "sha256"}`` of what is used.
 
     Raises ``cvdeeppt.WeightsError`` for a file that is not a Deep-PT weights file, and
     :class:`MethodUnavailable` when cvdeeppt does not import.
@@ -199,7 +201,7 @@ def _track_ablation(name: str) -> Callable[..., Result]:
                           LK_PARAMS["criteria"])
         return r.points, r.found, time.perf_counter() - t0
 
-    track.__doc__ = f"``{name}``: an ablation of ``deep``, see the module docstring."
+    track.__doc__ = f"``{name}``: a variant of ``deep``, see the module docstring."
     return track
 
 

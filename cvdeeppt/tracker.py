@@ -28,7 +28,7 @@ DEFAULTS = {
     "fb_check": 1.0,          # > 0: status 0 unless tracking back from the result returns within this (px)
     "level_step": 2,          # coarse-to-fine searches every this many levels from the top down, then
                               # level 0 (3, 1, 0 for maxLevel 3); 1: every level
-    "keep_initial": True,     # also search around the initial guess at every level below the top
+    "keep_initial": False,    # also search around the initial guess at every level below the top
     "klt_hypothesis": False,  # also search, at level 0, around where pyramidal Lucas-Kanade went
     "neighbours": 8,          # > 0: also search, at level 0, around the median motion of this many nearest
                               # other points whose first match is trusted (0: off)
@@ -393,8 +393,8 @@ class DeepTracker:
         p = pts[idx]
         initial = np.zeros_like(p) if guess is None else guess[idx].astype(np.float64) - p
         top = self.max_level((h, w), max_level)
-        # the backward pass of the check (fb False) needs no window around its zero initial guess:
-        # measured, it keeps the same points as well as with one
+        # the backward pass of the check (fb False) needs no window around its zero initial guess
+        # (with keep_initial on, measured: it keeps the same points, as often right, as with one)
         est, sc, on_border = self._deep_any(prev_gray, next_gray, p, initial, top, win_size, criteria,
                                             keep_initial=fb)
         min_eig = np.zeros(n, np.float32)

@@ -40,17 +40,15 @@ def _acc(results, name):
 
 
 @_xfail({
-    "sintel_clean": "measured deep 74.7/78.2 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
-    "sintel_final": "measured deep 75.4/86.8 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    "sintel_clean": "measured deep 75.3/79.0 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    "sintel_final": "measured deep 75.6/86.5 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, name):
     a = _acc(results, name)
     assert a["deep"][0] >= a["klt_fb"][0] + 10 and a["deep"][2] >= a["klt_fb"][2] + 10, a
 
 
-@_xfail({
-    "sintel_clean": "measured deep 74.7/77.2/78.2 % vs DIS 71.8/76.6/78.9 % at 1/2/3 px, target above DIS",
-})
+@pytest.mark.parametrize("name", DATASETS)
 def test_beats_dis(results, name):
     a = _acc(results, name)
     assert all(d > s for d, s in zip(a["deep"], a["dis"])), a

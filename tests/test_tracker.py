@@ -139,7 +139,7 @@ def test_coarse_to_fine_visits_every_level_step_th_level_and_computes_only_those
 
 
 def test_backward_pass_searches_no_initial_window(pair, points, monkeypatch):
-    tracker = DeepTracker(neighbours=0)
+    tracker = DeepTracker(neighbours=0, keep_initial=True)
     seen = []
     chunk = tracker._deep_chunk
     monkeypatch.setattr(tracker, "_deep_chunk", lambda *a: seen.append(a[-1]) or chunk(*a))

@@ -181,7 +181,7 @@ def test_shared_kitti_numbers_are_sane(tmp_path):
 
 @needs_deep
 def test_deep_ablations_differ_from_deep_only_where_they_should():
-    """Each ablation is deep with one part off: the same statuses (deep_own: the same positions of
+    """Each variant is deep with one part changed: the same statuses (deep_own: the same positions of
     status-1 points, too), answers of the same layout."""
     from compare.methods import get_method
     from tests.conftest import textured_image
@@ -191,7 +191,7 @@ def test_deep_ablations_differ_from_deep_only_where_they_should():
     nxt = cv2.warpAffine(img, np.float32([[1, 0, 4.3], [0, 1, -2.6]]), (240, 160), borderMode=cv2.BORDER_REFLECT)
     pts = np.random.default_rng(0).uniform(20, 140, (80, 1, 2)).astype(np.float32)
     ref, st, _ = get_method("deep")(img, nxt, pts)
-    for name in ("deep_raw", "deep_c2f", "deep_own"):
+    for name in ("deep_raw", "deep_init", "deep_own"):
         p, s, dt = get_method(name)(img, nxt, pts)
         assert p.shape == ref.shape and p.dtype == np.float32 and s.dtype == bool and dt > 0
     own, st_own, _ = get_method("deep_own")(img, nxt, pts)
