@@ -141,9 +141,10 @@ def _run(args, argv) -> int:
         return 2
     points = args.points or (DEFAULT_POINTS if given else DEFAULT_POINTS_EMBEDDED)
     weights = None
-    if args.weights is not None and not any(m.startswith("deep") for m in args.methods):
+    runs_deep = any(m.startswith("deep") for m in args.methods)
+    if args.weights is not None and not runs_deep:
         _log.warning("--weights %s: no deep method among --methods, so it is not used", args.weights)
-    if any(m.startswith("deep") for m in args.methods):
+    if runs_deep:
         try:
             weights = set_deep_weights(args.weights)
         except MethodUnavailable:

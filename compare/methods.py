@@ -179,9 +179,9 @@ def set_deep_weights(path: Optional[str]) -> Dict[str, Optional[str]]:
     if path is None:
         _DEEP_MODEL.update(model="deeppt", path=None, sha256=WEIGHTS["deeppt"][1])
     else:
-        model = load_pretrained(path=path)
         digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
-        _DEEP_MODEL.update(model=model, path=str(path), sha256=digest)
+        # checked against the digest just taken, so the file loaded is the file recorded
+        _DEEP_MODEL.update(model=load_pretrained(path=path, sha256=digest), path=str(path), sha256=digest)
     _ABLATION_TRACKERS.clear()
     return {"path": _DEEP_MODEL["path"], "sha256": _DEEP_MODEL["sha256"]}
 

@@ -306,8 +306,7 @@ def write_outputs(results: Sequence[DatasetResult], run_info: Dict, out: Path | 
            "one pair). MIS: back-projection error = distance between a point and its tracked position mapped back "
            "through the ground-truth homography; mean ± std over the kept points, inliers over all points. MIS tracks: "
            "annotated tracks started at their first visible frame and tracked frame to frame; accuracy over the "
-           "visible "
-           "annotated frames, survival = share of tracks never marked lost.",
+           "visible annotated frames, survival = share of tracks never marked lost.",
            "",
            "Rows in *italics* are the paper's published numbers (Parchami & Sayed), measured on the real KITTI 2015 "
            "training set (about 30K points) and on da Vinci sequences - not on this run's data.",
