@@ -228,7 +228,15 @@ class DeepTracker:
 
     # -- features --------------------------------------------------------------------------------
     def pyramid(self, gray: np.ndarray) -> _Pyramid:
-        """The cached pyramid of ``gray`` (H, W) uint8, keyed by a hash of its content."""
+        """The cached pyramid of ``gray`` (H, W) uint8, keyed by a hash of its content.
+
+        A cached pyramid's own level-0 copy (``pyramid(x).levels[0]``, which nothing writes to) is
+        recognised by identity, without hashing it again.
+        """
+        with self._cache_lock:
+            for pyr in self._cache.values():
+                if pyr.levels[0] is gray:
+                    return pyr
         own = np.array(gray, copy=True, order="C")  # hashed and kept: another thread may refill ``gray``
         key = hashlib.blake2b(own.data, digest_size=16, person=b"%dx%d" % own.shape[:2]).hexdigest()
         with self._cache_lock:
@@ -262,8 +270,11 @@ class DeepTracker:
         h, w = img.shape
         padded = torch.from_numpy(
             cv2.copyMakeBorder(img, HALF_RF, HALF_RF, HALF_RF, HALF_RF, cv2.BORDER_REFLECT_101))
-        out = torch.empty((h, w, self.net.config["out_channels"]), device=self.device, dtype=self.dtype)
         rows = max(8, self.options["tile_pixels"] // w)
+        if rows >= h:  # one strip: the tower's channels-last output already is the (h, w, C) map
+            fmap = self.tower(normalize(padded.to(self.device, torch.float32))[None, None])[0]
+            return fmap.permute(1, 2, 0).contiguous()
+        out = torch.empty((h, w, self.net.config["out_channels"]), device=self.device, dtype=self.dtype)
         for r in range(0, h, rows):
             strip = padded[r:r + rows + 2 * HALF_RF].to(self.device, torch.float32)
             out[r:r + rows] = self.tower(normalize(strip)[None, None])[0].permute(1, 2, 0)
@@ -377,6 +388,8 @@ class DeepTracker:
 
     def _track(self, prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold,
                fb: bool) -> TrackResult:
+        # the cached pyramids' own copies: every later lookup finds them without hashing the images again
+        prev_gray, next_gray = self.pyramid(prev_gray).levels[0], self.pyramid(next_gray).levels[0]
         h, w = prev_gray.shape
         n = len(points)
         pts = points.astype(np.float64)

@@ -156,6 +156,27 @@ def test_backward_pass_searches_no_initial_window(pair, points, monkeypatch):
         assert (len(calls) > len(tracker._levels(3))) == more, calls
 
 
+def test_feature_strips_equal_one_strip(pair):
+    one = DeepTracker()
+    many = DeepTracker(tile_pixels=900 * 17)  # strips of 17 rows
+    for level in (0, 1):
+        a, b = one.features(one.pyramid(pair[0]), level), many.features(many.pyramid(pair[0]), level)
+        assert a.shape == b.shape and a.is_contiguous() and b.is_contiguous()
+        torch.testing.assert_close(a.float(), b.float(), atol=1e-2, rtol=1e-2)
+
+
+def test_a_track_call_hashes_each_image_once(pair, points, monkeypatch):
+    import cvdeeppt.tracker as tracker_module
+
+    tracker, calls = DeepTracker(), []
+    blake2b = tracker_module.hashlib.blake2b
+    monkeypatch.setattr(tracker_module.hashlib, "blake2b", lambda *a, **k: calls.append(1) or blake2b(*a, **k))
+    tracker.track(pair[0], pair[1], points, max_level=2)
+    assert len(calls) == 2
+    own = tracker.pyramid(pair[0]).levels[0]
+    assert tracker.pyramid(own) is tracker.pyramid(pair[0].copy()) and len(calls) == 4
+
+
 def test_strip_wise_detection_equals_whole_image():
     img = textured_image(300, 200)
     ref = DeepTracker().trackability(img)
