@@ -104,10 +104,10 @@ def centre_on_peak(prob: torch.Tensor) -> torch.Tensor:
     peak = prob.flatten(1).argmax(1)
     py, px = peak // w, peak % w
     padded = F.pad(prob, (RADIUS, RADIUS, RADIUS, RADIUS))
-    ys = (py[:, None] + torch.arange(h, device=prob.device)[None])  # (N, h) rows in padded coords
-    xs = (px[:, None] + torch.arange(w, device=prob.device)[None])
-    idx = torch.arange(n, device=prob.device)[:, None, None]
-    return padded[idx, ys[:, :, None], xs[:, None, :]]
+    pw = w + 2 * RADIUS
+    grid = (torch.arange(h, device=prob.device)[:, None] * pw + torch.arange(w, device=prob.device)[None]).flatten()
+    index = (py * pw + px)[:, None] + grid[None]  # (N, h * w) positions in the flattened padded maps
+    return padded.flatten(1).gather(1, index).view(n, h, w)
 
 
 class ScoreHead(nn.Module):

@@ -334,14 +334,11 @@ class DeepTracker:
         c[:, 0] = np.clip(c[:, 0], -RADIUS, lw - 1 + RADIUS)
         c[:, 1] = np.clip(c[:, 1], -RADIUS, lh - 1 + RADIUS)
         chunk = self.options["chunk"]
-        new = np.empty_like(c)
-        logits = []
-        for a in range(0, len(q), chunk):
-            lg = self._match(prev_map, next_map, q[a:a + chunk].astype(np.int64), c[a:a + chunk].astype(np.int64))
-            offset, _ = subpixel_peak(lg)
-            new[a:a + chunk] = c[a:a + chunk] + offset.cpu().double().numpy()
-            logits.append(lg)
-        return new, torch.cat(logits)
+        qi, ci = q.astype(np.int64), c.astype(np.int64)
+        logits = torch.cat([self._match(prev_map, next_map, qi[a:a + chunk], ci[a:a + chunk])
+                            for a in range(0, len(q), chunk)])
+        offset, _ = subpixel_peak(logits)
+        return c + offset.cpu().double().numpy(), logits
 
     @torch.inference_mode()
     def track(self, prev_gray: np.ndarray, next_gray: np.ndarray, points: np.ndarray,
