@@ -211,8 +211,10 @@ def subpixel_peak(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
                           torch.zeros_like(den))
         return off.clamp(-0.5, 0.5)
 
-    finite = torch.nan_to_num(logits, neginf=-1e4, posinf=1e4)
-    dx = fit(px, px > 0, px < w - 1, lambda c: finite[idx, py, c])
-    dy = fit(py, py > 0, py < h - 1, lambda c: finite[idx, c, px])
+    def at(y, x):  # -inf outside the map (and +inf) become finite for the fit
+        return torch.nan_to_num(logits[idx, y, x], neginf=-1e4, posinf=1e4)
+
+    dx = fit(px, px > 0, px < w - 1, lambda c: at(py, c))
+    dy = fit(py, py > 0, py < h - 1, lambda c: at(c, px))
     offset = torch.stack([px.float() + dx - RADIUS, py.float() + dy - RADIUS], 1)
     return offset, torch.stack([px, py], 1)

@@ -204,7 +204,7 @@ class DeepTracker:
     Parameters
     ----------
     model : str or DeepPT
-        Name of packaged weights (``"deeppt"``) or a model instance.
+        Name of packaged weights (``"deeppt"``, or the lighter ``"deeppt_fast"``) or a model instance.
     device : None, "cpu", "cuda", "auto" or torch.device
         ``None`` is the CPU; ``"auto"`` takes CUDA when available.
     **options
@@ -303,25 +303,21 @@ class DeepTracker:
         ctr = torch.from_numpy(centre).to(self.device)
         vec = prev_map[q[:, 1], q[:, 0]]  # (n, C)
         offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
-        # row-major pixel index of every window position: centre + a fixed offset grid, except for
-        # windows that leave the map, whose positions are clamped to it (and masked below)
-        idx = (ctr[:, 1] * w + ctr[:, 0])[:, None] + (offsets[:, None] * w + offsets[None, :]).flatten()
-        cx, cy = ctr[:, 0], ctr[:, 1]
-        edge = torch.nonzero((cx < RADIUS) | (cx >= w - RADIUS) | (cy < RADIUS) | (cy >= h - RADIUS))[:, 0]
-        inside = None
-        if len(edge):
-            xs, ys = cx[edge, None] + offsets, cy[edge, None] + offsets  # (e, 37)
-            inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
-            idx[edge] = (ys.clamp(0, h - 1)[:, :, None] * w + xs.clamp(0, w - 1)[:, None, :]).flatten(1)
+        # row-major pixel index of every window position; positions off the map are clamped to it
+        # (and masked below)
+        xs, ys = ctr[:, 0, None] + offsets, ctr[:, 1, None] + offsets  # (n, 37)
+        idx = (ys.clamp(0, h - 1) * w)[:, :, None] + xs.clamp(0, w - 1)[:, None, :]  # (n, 37, 37)
         flat = next_map.view(h * w, c)
         if h * w <= self.options["dense_pixels"]:
-            logits = (vec @ flat.T).gather(1, idx)
+            logits = (vec @ flat.T).gather(1, idx.flatten(1))
         else:
             windows = flat.index_select(0, idx.flatten()).view(len(q), WINDOW * WINDOW, c)
             logits = torch.bmm(windows, vec[:, :, None])[:, :, 0]
         logits = logits.float().view(-1, WINDOW, WINDOW)
-        if inside is not None:
-            logits[edge] = logits[edge].masked_fill_(~inside, float("-inf"))
+        cx, cy = centre[:, 0], centre[:, 1]
+        if ((cx < RADIUS) | (cx >= w - RADIUS) | (cy < RADIUS) | (cy >= h - RADIUS)).any():
+            inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
+            logits.masked_fill_(~inside, float("-inf"))
         return logits
 
     def _search(self, prev_map, next_map, q, centre):
@@ -335,8 +331,15 @@ class DeepTracker:
         c[:, 1] = np.clip(c[:, 1], -RADIUS, lh - 1 + RADIUS)
         chunk = self.options["chunk"]
         qi, ci = q.astype(np.int64), c.astype(np.int64)
-        logits = torch.cat([self._match(prev_map, next_map, qi[a:a + chunk], ci[a:a + chunk])
-                            for a in range(0, len(q), chunk)])
+        parts = []
+        for a in range(0, len(q), chunk):
+            m = min(chunk, len(q) - a)
+            # padded (repeating the last point) to a power of two, at most ``chunk``: few distinct shapes,
+            # so oneDNN reuses its compiled kernels instead of building new ones for every chunk size
+            size = min(chunk, 1 << max(3, (m - 1).bit_length()))
+            take = np.minimum(np.arange(a, a + size), a + m - 1)
+            parts.append(self._match(prev_map, next_map, qi[take], ci[take])[:m])
+        logits = torch.cat(parts)
         offset, _ = subpixel_peak(logits)
         return c + offset.cpu().double().numpy(), logits
 
