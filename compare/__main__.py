@@ -141,9 +141,10 @@ def _run(args, argv) -> int:
         return 2
     points = args.points or (DEFAULT_POINTS if given else DEFAULT_POINTS_EMBEDDED)
     weights = None
-    runs_deep = any(m.startswith("deep") for m in args.methods)
+    runs_deep = any(m.startswith("deep") and m != "deep_fast" for m in args.methods)  # what --weights changes
     if args.weights is not None and not runs_deep:
-        _log.warning("--weights %s: no deep method among --methods, so it is not used", args.weights)
+        _log.warning("--weights %s: neither deep nor a variant of it among --methods, so it is not used",
+                     args.weights)
     if runs_deep:
         try:
             weights = set_deep_weights(args.weights)
@@ -189,7 +190,7 @@ def _run_with(args, argv, t0, given, points, weights) -> int:
         "seconds_total": round(time.perf_counter() - t0, 2),
         "versions": {"python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__},
     }
-    if "deep" in methods:
+    if any(m.startswith("deep") for m in methods):
         try:
             import cvdeeppt
             import torch

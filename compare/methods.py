@@ -20,6 +20,9 @@ klt_fb
     ``klt`` plus the backward pass of OpenCV's ``samples/python/lk_track.py``:
     ``d = abs(p0 - p0r).reshape(-1, 2).max(-1)``, ``status = st & (d < 1)``; positions are the
     forward ones. This is the baseline the paper compared against.
+deep_fast
+    ``deep`` with the lighter packaged model (``model="deeppt_fast"``: a 16-channel tower with
+    32-d features, trained by the same command); ``--weights`` does not change it.
 deep_raw, deep_init, deep_own
     Variants of ``deep`` with one part changed (through :class:`cvdeeppt.DeepTracker`, the same
     weights): ``deep_raw``
@@ -42,7 +45,7 @@ import cv2
 import numpy as np
 
 __all__ = ["DEFAULT_METHODS", "LK_PARAMS", "METHOD_NAMES", "MethodUnavailable", "get_method", "to_gray",
-           "track_klt", "track_klt_fb", "track_dis", "track_deep"]
+           "track_klt", "track_klt_fb", "track_dis", "track_deep", "track_deep_fast"]
 
 #: KLT parameters. OpenCV's ``lk_track.py`` uses ``winSize=(15, 15), maxLevel=2``; the project's
 #: measured reference numbers (KLT 69.5 / 73.3 / 74.5 % at 1 / 2 / 3 px on the shared KITTI pair,
@@ -55,9 +58,9 @@ LK_PARAMS = dict(
 )
 
 #: Method names in the order they are run and reported.
-METHOD_NAMES = ("deep", "deep_raw", "deep_init", "deep_own", "klt", "klt_fb", "dis")
+METHOD_NAMES = ("deep", "deep_fast", "deep_raw", "deep_init", "deep_own", "klt", "klt_fb", "dis")
 #: What runs when ``--methods`` is not given.
-DEFAULT_METHODS = ("deep", "klt", "klt_fb", "dis")
+DEFAULT_METHODS = ("deep", "deep_fast", "klt", "klt_fb", "dis")
 
 Result = Tuple[np.ndarray, np.ndarray, float]
 
@@ -147,11 +150,20 @@ def track_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     previous call's ``next`` reuses them, as it would in a tracking loop; each benchmark pair is
     timed on its first call. Raises :class:`MethodUnavailable` when cvdeeppt does not import.
     """
+    return _call_deep(prev, next, pts, _DEEP_MODEL["model"])
+
+
+def track_deep_fast(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
+    """:func:`track_deep` with the packaged lighter model ``"deeppt_fast"``."""
+    return _call_deep(prev, next, pts, "deeppt_fast")
+
+
+def _call_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray, model) -> Result:
     fn = _import_deep()
     pts = _check_pts(pts)
     g0, g1 = to_gray(prev), to_gray(next)
     t0 = time.perf_counter()
-    p1, st, _ = fn(g0, g1, pts, None, **LK_PARAMS, model=_DEEP_MODEL["model"])
+    p1, st, _ = fn(g0, g1, pts, None, **LK_PARAMS, model=model)
     dt = time.perf_counter() - t0
     if p1 is None:  # cv2's answer for empty input
         return np.zeros((0, 2), np.float32), np.zeros(0, bool), dt
@@ -206,7 +218,7 @@ def _track_ablation(name: str) -> Callable[..., Result]:
 
 
 _METHODS: Dict[str, Callable[..., Result]] = {
-    "deep": track_deep, **{name: _track_ablation(name) for name in _ABLATIONS},
+    "deep": track_deep, "deep_fast": track_deep_fast, **{name: _track_ablation(name) for name in _ABLATIONS},
     "klt": track_klt, "klt_fb": track_klt_fb, "dis": track_dis}
 
 

@@ -178,9 +178,10 @@ def plot_accuracy(result: DatasetResult, path: Path | str, max_px: float = 10.0)
     fig = _figure(6.0, 4.0)
     ax = fig.add_subplot(1, 1, 1)
     ks = np.linspace(0, max_px, 201)
-    styles = {"deep": "-", "klt": "--", "klt_fb": ":", "dis": "-."}  # klt and klt_fb share positions
+    # klt and klt_fb share positions
+    styles = {"deep": "-", "deep_fast": (0, (5, 1, 1, 1)), "klt": "--", "klt_fb": ":", "dis": "-."}
     for m, err in result.errors.items():
-        ax.plot(ks, 100 * accuracy_curve(err, ks), styles.get(m, "-"), lw=1.8, label=f"{m} ({len(err)} pts)")
+        ax.plot(ks, 100 * accuracy_curve(err, ks), linestyle=styles.get(m, "-"), lw=1.8, label=f"{m} ({len(err)} pts)")
     if result.family == "kitti":
         for (m, v), mk in zip(PAPER_KITTI.items(), ("o", "s")):
             ax.plot([1, 2, 3], [100 * v["acc1"], 100 * v["acc2"], 100 * v["acc3"]], mk, mfc="none",

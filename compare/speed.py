@@ -1,16 +1,19 @@
 """``python -m compare.speed``: Deep-PT against forward-backward KLT and DIS, timed side by side.
 
 Every number comes from one run on this machine: the methods are called in turn on the same
-frames, so a busy moment slows them all; the ratios are what to read. Prints, and writes to
+frames, so a busy moment slows them all; the ratios are what to read. Both packaged models run:
+``deep`` (``model="deeppt"``) and ``deep_fast`` (``model="deeppt_fast"``). Prints, and writes to
 ``--out`` (``speed.json``, ``speed.md``):
 
 1. per call on a 1242x375 sequence with 1000 points, in video mode (each call's ``prev`` is the
    last call's ``next``: Deep-PT reuses that frame's cached features) and cold (nothing cached),
    with the ratio to KLT-FB and points per second;
-2. where Deep-PT's cold call spends its time, per precision (``fp32`` and the default ``auto``);
+2. where Deep-PT's cold call spends its time, per model and precision (the default ``auto``, and
+   ``fp32`` for ``deeppt``);
 3. video-mode cost against the number of points (100 to 10 000) and the image size
    (320x240 to 1920x1080), with the growth exponent (1 = linear);
-4. the peak resident memory of a fresh process tracking 10 000 points on a 1920x1080 pair.
+4. the peak resident memory of a fresh process tracking 10 000 points on a 1920x1080 pair, per
+   model and precision.
 
 Frames are rendered (``compare.datasets.synthetic``: a KITTI-like street scene, zoomed a little
 more each frame); ``--kitti ROOT`` takes the first KITTI pair's left image instead.
@@ -42,8 +45,10 @@ POINTS = (100, 300, 1000, 3000, 10000)
 HEADLINE = ((1242, 375), 1000)
 MEMORY_CASE = ((1920, 1080), 10000)
 MEMORY_TARGET_MB = 1500
+MEMORY_RUNS = (("deeppt", "auto"), ("deeppt", "fp32"), ("deeppt_fast", "auto"))  # (model, precision)
 TARGETS = {"video": 3.0, "cold": 6.0}  # issue 5: at most this many times KLT-FB
-METHODS = ("deep", "klt_fb", "dis")
+METHODS = ("deep", "deep_fast", "klt_fb", "dis")
+DEEP_MODELS = {"deep": "deeppt", "deep_fast": "deeppt_fast"}  # method -> packaged model
 
 
 def make_frames(size, n_frames: int, seed: int = 0, base: Optional[np.ndarray] = None) -> List[np.ndarray]:
@@ -76,10 +81,10 @@ def make_points(gray: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     return np.ascontiguousarray(pts[:n], np.float32)
 
 
-def _clear_deep_cache() -> None:
+def _clear_deep_cache(model: str) -> None:
     from cvdeeppt.api import get_tracker
 
-    get_tracker().clear_cache()
+    get_tracker(model).clear_cache()
 
 
 def _time_sequence(methods: Dict[str, Callable], frames, pts, bar, cold: bool) -> Dict[str, float]:
@@ -91,8 +96,8 @@ def _time_sequence(methods: Dict[str, Callable], frames, pts, bar, cold: bool) -
     times: Dict[str, list] = {m: [] for m in methods}
     for i in range(1, len(frames)):
         for name, fn in methods.items():
-            if cold and name == "deep":
-                _clear_deep_cache()
+            if cold and name in DEEP_MODELS:
+                _clear_deep_cache(DEEP_MODELS[name])
             _, _, dt = fn(frames[i - 1], frames[i], pts)
             if cold or i > 1:
                 times[name].append(dt)
@@ -100,16 +105,16 @@ def _time_sequence(methods: Dict[str, Callable], frames, pts, bar, cold: bool) -
     return {m: float(np.median(t)) for m, t in times.items()}
 
 
-def _profile(frames, pts, precisions=("fp32", "auto")) -> Dict[str, Dict[str, float]]:
-    """Seconds of Deep-PT's stages on the first pair (cold), per precision."""
+def _profile(frames, pts, runs) -> Dict[str, Dict[str, float]]:
+    """Seconds of Deep-PT's stages on the first pair (cold), per ``(model, precision)`` of ``runs``."""
     from cvdeeppt import DeepTracker
 
     out = {}
     a, b = frames[0], frames[1]
     p = pts.reshape(-1, 2)
     kw = dict(max_level=LK_PARAMS["maxLevel"], win_size=LK_PARAMS["winSize"], criteria=LK_PARAMS["criteria"])
-    for prec in precisions:
-        tr = DeepTracker("deeppt", precision=prec)
+    for model, prec in runs:
+        tr = DeepTracker(model, precision=prec)
         tr.track(a, b, p[:16], **kw)  # one-off set-up
         tr.clear_cache()
         row = {"dtype": str(tr.dtype).replace("torch.", "")}
@@ -124,7 +129,7 @@ def _profile(frames, pts, precisions=("fp32", "auto")) -> Dict[str, Dict[str, fl
         tr.track(a, b, p, **kw)
         row["match_score_refine"] = time.perf_counter() - t0
         row["total"] = row["tower_prev"] + row["tower_next"] + row["match_score_refine"]
-        out[prec] = row
+        out[f"{model} {prec}"] = row
     return out
 
 
@@ -142,11 +147,11 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale / 2**20
 
 
-def _memory_child(size, n: int, precision: str) -> None:
+def _memory_child(size, n: int, model: str, precision: str) -> None:
     """Run in a fresh process: peak RSS (MB) before and after one cold Deep-PT call; prints JSON."""
     from cvdeeppt import DeepTracker
 
-    tracker = DeepTracker("deeppt", precision=precision)
+    tracker = DeepTracker(model, precision=precision)
     frames = make_frames(size, 2)
     pts = make_points(frames[0], n).reshape(-1, 2)
     tracker.track(frames[0][:64, :64], frames[1][:64, :64], pts[:4] % 60)  # one-off set-up
@@ -160,8 +165,8 @@ def _memory_child(size, n: int, precision: str) -> None:
                       "dtype": str(tracker.dtype).replace("torch.", "")}))
 
 
-def _memory(size, n: int, precision: str) -> Dict[str, float]:
-    cmd = [sys.executable, "-m", "compare.speed", "--memory-child", f"{size[0]}x{size[1]}", str(n), precision]
+def _memory(size, n: int, model: str, precision: str) -> Dict[str, float]:
+    cmd = [sys.executable, "-m", "compare.speed", "--memory-child", f"{size[0]}x{size[1]}", str(n), model, precision]
     r = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=900)
     if r.returncode != 0:
         raise RuntimeError(f"memory run failed ({r.returncode}): {r.stderr.strip()[-500:]}")
@@ -191,10 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="timed calls per case (median; default 5)")
     p.add_argument("--kitti", metavar="ROOT", help="use the first left image of a KITTI 2015 training folder")
     p.add_argument("--quick", action="store_true",
-                   help="two sizes and point counts, 1 repeat, no fp32 profile, no memory run (a smoke test)")
-    p.add_argument("--no-memory", action="store_true", help="skip the peak-memory run")
+                   help="two sizes and point counts, 1 repeat, no fp32 profile, no memory runs (a smoke test)")
+    p.add_argument("--no-memory", action="store_true", help="skip the peak-memory runs")
     p.add_argument("--out", default="compare_results/speed", metavar="DIR", help="where speed.json/.md go")
-    p.add_argument("--memory-child", nargs=3, metavar=("WxH", "N", "PRECISION"), help=argparse.SUPPRESS)
+    p.add_argument("--memory-child", nargs=4, metavar=("WxH", "N", "MODEL", "PRECISION"), help=argparse.SUPPRESS)
     return p
 
 
@@ -211,7 +216,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     if args.memory_child:
         w, h = (int(v) for v in args.memory_child[0].split("x"))
-        _memory_child((w, h), int(args.memory_child[1]), args.memory_child[2])
+        _memory_child((w, h), int(args.memory_child[1]), args.memory_child[2], args.memory_child[3])
         return 0
     if args.repeats < 1:
         print("--repeats must be at least 1", file=sys.stderr)
@@ -241,7 +246,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         head = {"video": _time_sequence(methods, frames, pts, bar, cold=False),
                 "cold": _time_sequence(methods, frames[:repeats + 1], pts, bar, cold=True)}
         result["headline"] = {"size": size, "points": n, **head}
-        result["profile"] = _profile(frames, pts, ("auto",) if args.quick else ("fp32", "auto"))
+        runs = [("deeppt", "auto"), ("deeppt_fast", "auto")] + ([] if args.quick else [("deeppt", "fp32")])
+        result["profile"] = _profile(frames, pts, runs)
         by_points = {}
         for k in counts:
             by_points[k] = _time_sequence(methods, frames, make_points(frames[0], k), bar, cold=False)
@@ -253,7 +259,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         result["by_size"] = by_size
     if not (args.quick or args.no_memory):
         result["memory"] = {"size": MEMORY_CASE[0], "points": MEMORY_CASE[1],
-                            "runs": {p: _memory(*MEMORY_CASE, p) for p in ("auto", "fp32")}}
+                            "runs": {f"{m} {p}": _memory(*MEMORY_CASE, m, p) for m, p in MEMORY_RUNS}}
     text = report(result, sizes, counts)
     print(text)
     out = Path(args.out)
@@ -285,8 +291,9 @@ def report(result: dict, sizes, counts) -> str:
             rows.append([mode, name, _fmt_ms(t), f"{t / ref:.1f}", f"{h['points'] / t:,.0f}"])
     parts.append(f"\n### Per call: {h['size'][0]}x{h['size'][1]}, {h['points']} points\n\n"
                  + _table(["mode", "method", "ms / call", "x KLT-FB", "points / s"], rows))
-    verdict = [f"{mode}: deep is {h[mode]['deep'] / h[mode]['klt_fb']:.1f}x KLT-FB (target <= {t:.0f}x, "
-               f"{'met' if h[mode]['deep'] <= t * h[mode]['klt_fb'] else 'not met'})" for mode, t in TARGETS.items()]
+    verdict = [f"{mode}: {d} is {h[mode][d] / h[mode]['klt_fb']:.1f}x KLT-FB (target <= {t:.0f}x, "
+               f"{'met' if h[mode][d] <= t * h[mode]['klt_fb'] else 'not met'})"
+               for d in DEEP_MODELS for mode, t in TARGETS.items()]
     parts.append("\n" + "; ".join(verdict) + ".")
     prof = result["profile"]
     rows = [[stage] + [_fmt_ms(prof[p][stage]) for p in prof]
@@ -297,12 +304,12 @@ def report(result: dict, sizes, counts) -> str:
         data = result[key]
         keys = list(data)
         rows = [[str(k)] + [_fmt_ms(data[k][name]) for name in METHODS]
-                + [f"{data[k]['deep'] / data[k]['klt_fb']:.1f}"] for k in keys]
+                + [f"{data[k][d] / data[k]['klt_fb']:.1f}" for d in DEEP_MODELS] for k in keys]
         x = list(counts) if key == "by_points" else [w * hh for w, hh in sizes]
         exps = {name: _exponent(x, [data[k][name] for k in keys]) for name in METHODS}
-        rows.append(["growth exponent"] + [f"{exps[name]:.2f}" for name in METHODS] + [""])
+        rows.append(["growth exponent"] + [f"{exps[name]:.2f}" for name in METHODS] + [""] * len(DEEP_MODELS))
         parts.append(f"\n### Video mode against {title} (ms / call)\n\n"
-                     + _table([label] + list(METHODS) + ["deep / KLT-FB"], rows))
+                     + _table([label] + list(METHODS) + [f"{d} / KLT-FB" for d in DEEP_MODELS], rows))
     if "memory" in result:
         mem = result["memory"]
         rows = [[f"{p} ({r['dtype']})", f"{r['peak_mb']:.0f}", f"{r['peak_mb'] - r['baseline_mb']:.0f}",
@@ -310,7 +317,7 @@ def report(result: dict, sizes, counts) -> str:
                 for p, r in mem["runs"].items()]
         parts.append(f"\n### Peak memory: {mem['size'][0]}x{mem['size'][1]} pair, {mem['points']:,} points, one cold "
                      "call in a fresh process\n\n"
-                     + _table(["precision", "peak RSS (MB)", "above the loaded library (MB)", "seconds",
+                     + _table(["model, precision", "peak RSS (MB)", "above the loaded library (MB)", "seconds",
                                f"< {MEMORY_TARGET_MB} MB"], rows))
     return "\n".join(parts)
 

@@ -234,7 +234,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         Finite. As cv2: a point whose ``winSize`` patch has a minimum-eigenvalue measure below it gets
         status 0. Also passed to the Lucas-Kanade refinement.
     model : str or DeepPT
-        Packaged weights to use (``"deeppt"``).
+        Packaged weights to use: ``"deeppt"`` (default) or the lighter, faster ``"deeppt_fast"``
+        (see :data:`cvdeeppt.weights.WEIGHTS`), or a model instance.
     device : None, "cpu", "cuda" or "auto"
         Where the network runs; ``None`` is the CPU.
 

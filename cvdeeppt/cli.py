@@ -143,6 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="resize frames by S before tracking (output at that size too; default 1)")
     p.add_argument("--trail", type=int, default=10, metavar="N", help="positions drawn per path (default 10)")
     p.add_argument("--fps", type=float, default=None, help="output frame rate (default: the input's, or 25)")
+    p.add_argument("--model", default="deeppt",
+                   help="packaged weights for --method deep: deeppt (default) or the lighter deeppt_fast")
     p.add_argument("--device", default=None, help="cpu, cuda or auto (default cpu)")
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="CPU threads for the network (torch.set_num_threads; default: torch's)")
@@ -183,7 +185,8 @@ def track(args: argparse.Namespace) -> int:
     try:
         tracker = PointTracker(max_points=args.max_points, min_points=args.min_points,
                                min_distance=args.min_distance, quality_level=args.quality_level,
-                               fb_check=args.fb_check, history=args.trail, method=args.method, device=args.device)
+                               fb_check=args.fb_check, history=args.trail, method=args.method, model=args.model,
+                               device=args.device)
     except InputError as exc:  # the message names the parameter: max_points is --max-points
         name = str(exc).split(":")[0]
         return _fail(f"--{name.replace('_', '-')}{str(exc)[len(name):]}", 2)

@@ -110,7 +110,7 @@ class PointTracker:
     block_size : int
         ``blockSize`` of ``cv2.goodFeaturesToTrack`` (lk_track's 7); unused by the deep detector.
     model : str
-        Packaged weights for Deep-PT.
+        Packaged weights for Deep-PT (``"deeppt"`` or the lighter ``"deeppt_fast"``).
     device : None, "cpu", "cuda" or "auto"
         Where the network runs.
 

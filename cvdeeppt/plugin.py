@@ -182,7 +182,7 @@ class SparseDeepOpticalFlow:
         minEigThreshold : float
             Below this KLT measure the refinement is skipped.
         model : str
-            Packaged weights (``"deeppt"``).
+            Packaged weights (``"deeppt"`` or the lighter ``"deeppt_fast"``).
         device : None, "cpu", "cuda" or "auto"
             Where the network runs.
 

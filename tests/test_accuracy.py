@@ -40,25 +40,30 @@ CASES = {
 HARD = ("shift_100px", "brightness")
 
 
-def _errors(case):
+MODELS = ("deeppt", "deeppt_fast")
+
+
+def _errors(case, model):
     affine, gain, bias = CASES[case]
     img, nxt, pts, truth = _scene(affine, gain=gain, bias=bias)
-    deep, st, _ = calcOpticalFlowDeep(img, nxt, pts, None, **LK)
+    deep, st, _ = calcOpticalFlowDeep(img, nxt, pts, None, **LK, model=model)
     klt, _, _ = cv2.calcOpticalFlowPyrLK(img, nxt, pts, None, **LK)
     e_deep = np.linalg.norm(deep.reshape(-1, 2) - truth, axis=1)
     e_klt = np.linalg.norm(klt.reshape(-1, 2) - truth, axis=1)
     return e_deep, e_klt, st.ravel().astype(bool)
 
 
+@pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("case", CASES)
-def test_median_error_under_0_3_px(case):
-    e_deep, _, status = _errors(case)
+def test_median_error_under_0_3_px(case, model):
+    e_deep, _, status = _errors(case, model)
     assert np.median(e_deep) < 0.3, f"{case}: median {np.median(e_deep):.3f} px"
     assert status.mean() > 0.8
 
 
+@pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("case", HARD)
-def test_beats_klt_on_hard_cases(case):
-    e_deep, e_klt, _ = _errors(case)
+def test_beats_klt_on_hard_cases(case, model):
+    e_deep, e_klt, _ = _errors(case, model)
     assert (e_deep <= 1).mean() > (e_klt <= 1).mean(), \
         f"{case}: deep {(e_deep <= 1).mean():.3f} vs klt {(e_klt <= 1).mean():.3f} within 1 px"

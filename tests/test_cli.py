@@ -68,6 +68,12 @@ def test_folder_to_annotated_video_and_csv(folder, tmp_path, capsys):
     assert "6 frames" in summary and str(out) in summary
 
 
+def test_the_fast_model(folder, tmp_path):
+    table = tmp_path / "tracks.csv"
+    assert cli.main(["track", str(folder), "--model", "deeppt_fast", "--csv", str(table)] + SMALL) == 0
+    assert sorted({r[0] for r in _read_csv(table)}) == list(range(6))
+
+
 def test_video_file_input_with_klt(frames, tmp_path):
     src = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(src), cv2.VideoWriter_fourcc(*"MJPG"), 10, (128, 96))
@@ -128,6 +134,8 @@ def test_unwritable_output_and_bad_arguments(folder, tmp_path, capsys):
     assert cli.main(["track", str(folder), "--max-points", "0", "--no-progress"]) == 2
     assert "--max-points" in capsys.readouterr().err
     assert cli.main(["track", str(folder), "--scale", "0"] + SMALL) == 2
+    assert cli.main(["track", str(folder), "--model", "nope"] + SMALL) == 2
+    assert "--model: expected one of ['deeppt', 'deeppt_fast']" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         cli.main(["track", str(folder), "--method", "sift"])
     assert exc.value.code == 2

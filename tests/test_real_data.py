@@ -18,7 +18,7 @@ from cvdeeppt import calcOpticalFlowDeep, goodFeaturesToTrackDeep
 @pytest.fixture(scope="module")
 def results(shared_data):
     datasets = [read_kitti(shared_data / "kitti2015")] + read_sintel(shared_data / "sintel")
-    methods, unavailable = load_methods(["deep", "klt_fb", "dis"])
+    methods, unavailable = load_methods(["deep", "deep_fast", "klt_fb", "dis"])
     assert not unavailable, unavailable
     out, failed = evaluate(datasets, methods, points=1000, seed=0, progress=False)
     assert not failed, failed
@@ -26,43 +26,51 @@ def results(shared_data):
 
 
 DATASETS = ["kitti2015_occ", "sintel_clean", "sintel_final"]
+MODELS = ["deep", "deep_fast"]  # model="deeppt" and model="deeppt_fast"
 
 
 def _xfail(reasons):
-    """Parametrise over DATASETS; those in ``reasons`` are expected failures with their measured gap."""
-    return pytest.mark.parametrize("name", [
-        pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=reasons[n])) if n in reasons else n
-        for n in DATASETS])
+    """Parametrise over MODELS x DATASETS; pairs in ``reasons`` are expected failures with their measured gap."""
+    return pytest.mark.parametrize("method,name", [
+        pytest.param(m, n, marks=pytest.mark.xfail(strict=True, reason=reasons[m, n])) if (m, n) in reasons
+        else (m, n) for m in MODELS for n in DATASETS])
 
 
 def _acc(results, name):
-    return {m: [100 * results[name][m][f"acc{k}"] for k in (1, 2, 3)] for m in ("deep", "klt_fb", "dis")}
+    return {m: [100 * results[name][m][f"acc{k}"] for k in (1, 2, 3)] for m in MODELS + ["klt_fb", "dis"]}
 
 
 @_xfail({
-    "sintel_clean": "measured deep 75.3/79.0 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
-    "sintel_final": "measured deep 75.6/86.5 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep", "sintel_clean"): "measured deep 75.3/79.0 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep", "sintel_final"): "measured deep 75.6/86.5 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_fast", "sintel_clean"): "measured deep_fast 73.8/77.3 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_fast", "sintel_final"): "measured deep_fast 75.1/85.7 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
-def test_beats_forward_backward_klt_by_10_points(results, name):
+def test_beats_forward_backward_klt_by_10_points(results, method, name):
     a = _acc(results, name)
-    assert a["deep"][0] >= a["klt_fb"][0] + 10 and a["deep"][2] >= a["klt_fb"][2] + 10, a
+    assert a[method][0] >= a["klt_fb"][0] + 10 and a[method][2] >= a["klt_fb"][2] + 10, a
 
 
-@pytest.mark.parametrize("name", DATASETS)
-def test_beats_dis(results, name):
+@_xfail({
+    ("deep_fast", "sintel_clean"): "measured deep_fast 73.8/76.3/77.3 % vs DIS 71.8/76.6/78.9 % at 1/2/3 px",
+    ("deep_fast", "sintel_final"): "measured deep_fast 75.1/81.3/85.7 % vs DIS 71.8/81.5/86.0 % at 1/2/3 px",
+})
+def test_beats_dis(results, method, name):
     a = _acc(results, name)
-    assert all(d > s for d, s in zip(a["deep"], a["dis"])), a
+    assert all(d > s for d, s in zip(a[method], a["dis"])), a
 
 
-@pytest.mark.parametrize("name", DATASETS)
-def test_kept_points_are_right(results, name):
-    m = results[name]["deep"]
+@_xfail({})
+def test_kept_points_are_right(results, method, name):
+    m = results[name][method]
     assert m["kept"] > 0.3, m
     assert m["acc3_kept"] >= 0.95, m
 
 
-def test_deep_detector_beats_good_features_to_track(shared_data):
-    """Points of goodFeaturesToTrackDeep are tracked within 1 px more often than cv2's corners."""
+@pytest.mark.parametrize("model", ["deeppt", "deeppt_fast"])
+def test_deep_detector_beats_good_features_to_track(shared_data, model):
+    """Points of goodFeaturesToTrackDeep are tracked within 1 px more often than cv2's corners (both
+    tracked by the same model)."""
     root = shared_data / "sintel" / "training"
     rates = {"deep": [], "cv2": []}
     for flo in sorted((root / "flow").glob("*/frame_*.flo")):
@@ -72,12 +80,12 @@ def test_deep_detector_beats_good_features_to_track(shared_data):
         b = cv2.imread(str(root / "clean" / scene / nxt), cv2.IMREAD_GRAYSCALE)
         flow = read_flo(flo)
         occ = read_mask(root / "occlusions" / scene / f"{frame}.png")
-        for name, pts in (("deep", goodFeaturesToTrackDeep(a, 500, 0.01, 7)),
+        for name, pts in (("deep", goodFeaturesToTrackDeep(a, 500, 0.01, 7, model=model)),
                           ("cv2", cv2.goodFeaturesToTrack(a, 500, 0.01, 7))):
             p = pts.reshape(-1, 2)
             xi, yi = np.rint(p[:, 0]).astype(int), np.rint(p[:, 1]).astype(int)
             truth = p + flow[yi, xi]
-            out, _, _ = calcOpticalFlowDeep(a, b, p.reshape(-1, 1, 2).copy(), None)
+            out, _, _ = calcOpticalFlowDeep(a, b, p.reshape(-1, 1, 2).copy(), None, model=model)
             err = np.linalg.norm(out.reshape(-1, 2) - truth, axis=1)
             rates[name].append((err <= 1)[~occ[yi, xi]].mean())
     assert np.mean(rates["deep"]) > np.mean(rates["cv2"]), rates

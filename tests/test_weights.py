@@ -11,17 +11,26 @@ import pytest
 import torch
 
 import cvdeeppt
-from cvdeeppt.weights import WEIGHTS, WeightsError, load_pretrained, weights_path
+from cvdeeppt.weights import MODEL_CARDS, WEIGHTS, WeightsError, load_pretrained, weights_path
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_packaged_weights_match_registered_sha256():
-    data = weights_path("deeppt").read_bytes()
-    assert hashlib.sha256(data).hexdigest() == WEIGHTS["deeppt"][1]
+@pytest.mark.parametrize("name", sorted(WEIGHTS))
+def test_packaged_weights_match_registered_sha256_and_their_card(name):
+    data = weights_path(name).read_bytes()
+    assert hashlib.sha256(data).hexdigest() == WEIGHTS[name][1]
     assert len(data) < 8 * 2 ** 20
-    card = (ROOT / "cvdeeppt" / "weights" / "MODEL_CARD.md").read_text()
-    assert WEIGHTS["deeppt"][1] in card
+    card = (ROOT / "cvdeeppt" / "weights" / MODEL_CARDS[name]).read_text()
+    assert WEIGHTS[name][1] in card and f"`{WEIGHTS[name][0]}`" in card
+    model = load_pretrained(name)
+    assert f"channels={model.config['channels']}, out_channels={model.config['out_channels']}" in card
+
+
+def test_the_fast_model_is_lighter():
+    full, fast = load_pretrained("deeppt"), load_pretrained("deeppt_fast")
+    count = lambda m: sum(p.numel() for p in m.tower.parameters())  # noqa: E731
+    assert count(fast) * 3 < count(full) and fast.config["out_channels"] < full.config["out_channels"]
 
 
 def test_altered_truncated_and_foreign_files_fail_clearly(tmp_path):
@@ -62,4 +71,5 @@ def test_built_wheel_contains_the_weights(tmp_path):
                     "-w", str(tmp_path), str(ROOT)], check=True, capture_output=True)
     wheel = next(tmp_path.glob("cvdeeppt-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
-    assert "cvdeeppt/weights/deeppt.pt" in names and "cvdeeppt/weights/MODEL_CARD.md" in names
+    for name in WEIGHTS:
+        assert f"cvdeeppt/weights/{WEIGHTS[name][0]}" in names and f"cvdeeppt/weights/{MODEL_CARDS[name]}" in names

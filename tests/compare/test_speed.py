@@ -30,11 +30,11 @@ def test_quick_run_prints_and_writes_every_table(tmp_path, capsys):
         assert title in text
     result = json.loads((tmp_path / "speed.json").read_text())
     for mode in ("video", "cold"):
-        assert set(result["headline"][mode]) == {"deep", "klt_fb", "dis"}
+        assert set(result["headline"][mode]) == {"deep", "deep_fast", "klt_fb", "dis"}
         assert all(t > 0 for t in result["headline"][mode].values())
     assert (tmp_path / "speed.md").read_text().strip() == text.split("\nwritten:")[0].strip()
 
 
 def test_memory_child_reports_peak_rss():
-    r = speed._memory((320, 240), 50, "auto")
+    r = speed._memory((320, 240), 50, "deeppt_fast", "auto")
     assert r["peak_mb"] >= r["baseline_mb"] > 0 and r["seconds"] > 0
