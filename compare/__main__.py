@@ -73,8 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", type=_methods_arg, default=list(DEFAULT_METHODS),
                    help=f"comma-separated, from {','.join(METHOD_NAMES)} (default: {','.join(DEFAULT_METHODS)})")
     p.add_argument("--weights", metavar="FILE", default=None,
-                   help="Deep-PT weights file (deeppt.pt from python -m cvdeeppt.train) for deep and its variants "
-                        "(default: the packaged weights)")
+                   help="Deep-PT weights file (deeppt.pt from python -m cvdeeppt.train) for deep and its variants, "
+                        "not deep_fast (default: the packaged weights)")
     p.add_argument("--max-motion", type=float, default=18.0, metavar="PX",
                    help="bound of the small-motion subset (default 18 px, the paper's training range)")
     p.add_argument("--points", type=int, default=None, metavar="N",
@@ -184,6 +184,7 @@ def _run_with(args, argv, t0, given, points, weights) -> int:
         "unavailable": unavailable,
         "failed": failed,
         "deep_weights": weights,
+        "deep_fast_weights": _packaged_weights("deeppt_fast") if "deep_fast" in methods else None,
         "points": points, "seed": args.seed, "max_motion": args.max_motion, "kitti_gt": args.kitti_gt,
         "datasets": [{"name": d.name, "root": "(generated)" if not given else str(d.root), "items": len(d.items)}
                      for d in datasets],
@@ -201,6 +202,13 @@ def _run_with(args, argv, t0, given, points, weights) -> int:
     print(markdown_tables(results), end="")
     print(f"\nwritten to {Path(args.out)}/: " + ", ".join(sorted(p.name for p in files.values())))
     return 0
+
+
+def _packaged_weights(name: str):
+    """``{"path": None, "sha256"}`` of packaged weights ``name`` (what run.json records for them)."""
+    from cvdeeppt.weights import WEIGHTS
+
+    return {"path": None, "sha256": WEIGHTS[name][1]}
 
 
 if __name__ == "__main__":

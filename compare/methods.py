@@ -22,7 +22,7 @@ klt_fb
     forward ones. This is the baseline the paper compared against.
 deep_fast
     ``deep`` with the lighter packaged model (``model="deeppt_fast"``: a 16-channel tower with
-    32-d features, trained by the same command); ``--weights`` does not change it.
+    32-d features, trained by the same program on the same data); ``--weights`` does not change it.
 deep_raw, deep_init, deep_own
     Variants of ``deep`` with one part changed (through :class:`cvdeeppt.DeepTracker`, the same
     weights): ``deep_raw``

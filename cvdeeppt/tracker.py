@@ -234,8 +234,9 @@ class DeepTracker:
         recognised by identity, without hashing it again.
         """
         with self._cache_lock:
-            for pyr in self._cache.values():
+            for key, pyr in self._cache.items():
                 if pyr.levels[0] is gray:
+                    self._cache.move_to_end(key)
                     return pyr
         own = np.array(gray, copy=True, order="C")  # hashed and kept: another thread may refill ``gray``
         key = hashlib.blake2b(own.data, digest_size=16, person=b"%dx%d" % own.shape[:2]).hexdigest()
@@ -334,9 +335,9 @@ class DeepTracker:
         parts = []
         for a in range(0, len(q), chunk):
             m = min(chunk, len(q) - a)
-            # padded (repeating the last point) to a power of two, at most ``chunk``: few distinct shapes,
+            # padded (repeating the last point) to a multiple of 16, at most ``chunk``: few distinct shapes,
             # so oneDNN reuses its compiled kernels instead of building new ones for every chunk size
-            size = min(chunk, 1 << max(3, (m - 1).bit_length()))
+            size = min(chunk, -(-m // 16) * 16)
             take = np.minimum(np.arange(a, a + size), a + m - 1)
             parts.append(self._match(prev_map, next_map, qi[take], ci[take])[:m])
         logits = torch.cat(parts)
@@ -388,8 +389,6 @@ class DeepTracker:
 
     def _track(self, prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold,
                fb: bool) -> TrackResult:
-        # the cached pyramids' own copies: every later lookup finds them without hashing the images again
-        prev_gray, next_gray = self.pyramid(prev_gray).levels[0], self.pyramid(next_gray).levels[0]
         h, w = prev_gray.shape
         n = len(points)
         pts = points.astype(np.float64)
@@ -403,6 +402,8 @@ class DeepTracker:
         idx = np.flatnonzero(ok)
         if len(idx) == 0:
             return TrackResult(out, found, score, np.zeros(n, np.float32))
+        # the cached pyramids' own copies: every later lookup finds them without hashing the images again
+        prev_gray, next_gray = self.pyramid(prev_gray).levels[0], self.pyramid(next_gray).levels[0]
         p = pts[idx]
         initial = np.zeros_like(p) if guess is None else guess[idx].astype(np.float64) - p
         top = self.max_level((h, w), max_level)

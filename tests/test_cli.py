@@ -68,10 +68,15 @@ def test_folder_to_annotated_video_and_csv(folder, tmp_path, capsys):
     assert "6 frames" in summary and str(out) in summary
 
 
-def test_the_fast_model(folder, tmp_path):
-    table = tmp_path / "tracks.csv"
+def test_the_fast_model(folder, tmp_path, monkeypatch):
+    import cvdeeppt.api
+
+    table, models = tmp_path / "tracks.csv", set()
+    calc = cvdeeppt.api.calcOpticalFlowDeep
+    monkeypatch.setattr(cvdeeppt.api, "calcOpticalFlowDeep", lambda *a, **k: models.add(k["model"]) or calc(*a, **k))
     assert cli.main(["track", str(folder), "--model", "deeppt_fast", "--csv", str(table)] + SMALL) == 0
     assert sorted({r[0] for r in _read_csv(table)}) == list(range(6))
+    assert models == {"deeppt_fast"}
 
 
 def test_video_file_input_with_klt(frames, tmp_path):

@@ -231,6 +231,18 @@ def test_weights_file_is_used_and_recorded(tmp_path, chairs_root):
         assert runs["other"][0][m]["median_epe"] != runs["packaged"][0][m]["median_epe"]
 
 
+def test_weights_leave_deep_fast_alone_and_run_json_records_its_sha(tmp_path, chairs_root, capsys):
+    from cvdeeppt.weights import WEIGHTS
+
+    out = tmp_path / "o"
+    assert main(["--chairs", str(chairs_root), "--methods", "deep_fast", "--points", "20", "--out", str(out),
+                 "--no-progress", "--weights", str(tmp_path / "unused.pt")]) == 0
+    assert "neither deep nor a variant of it" in capsys.readouterr().err
+    run = json.loads((out / "run.json").read_text())
+    assert run["deep_fast_weights"] == {"path": None, "sha256": WEIGHTS["deeppt_fast"][1]}
+    assert run["deep_weights"] is None and run["methods"] == ["deep_fast"]
+
+
 def test_bad_weights_file_names_the_argument(tmp_path, chairs_root, capsys):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a weights file")
