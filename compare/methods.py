@@ -138,7 +138,7 @@ def _import_deep():
         import cvdeeppt
         fn = cvdeeppt.calcOpticalFlowDeep
     except Exception as e:  # any failure to import means the method is not available
-        raise MethodUnavailable(f"deep: cvdeeppt.calcOpticalFlowDeep cannot be imported "
+        raise MethodUnavailable(f"cvdeeppt.calcOpticalFlowDeep cannot be imported "
                                 f"({type(e).__name__}: {e})") from None
     return fn
 

@@ -171,7 +171,10 @@ def track(args: argparse.Namespace) -> int:
     """Run the ``track`` command (see the module docstring for the exit statuses)."""
     from .api import InputError
     from .pipeline import PointTracker
-    from .weights import WeightsError
+    from .weights import WEIGHTS, WeightsError
+
+    if args.model not in WEIGHTS:  # checked here: the library's message also offers DeepPT instances
+        return _fail(f"--model: expected one of {sorted(WEIGHTS)}, got {args.model!r}", 2)
 
     if not args.scale > 0:
         return _fail(f"--scale: expected a number > 0, got {args.scale}", 2)

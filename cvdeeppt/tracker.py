@@ -230,8 +230,8 @@ class DeepTracker:
     def pyramid(self, gray: np.ndarray) -> _Pyramid:
         """The cached pyramid of ``gray`` (H, W) uint8, keyed by a hash of its content.
 
-        A cached pyramid's own level-0 copy (``pyramid(x).levels[0]``, which nothing writes to) is
-        recognised by identity, without hashing it again.
+        A cached pyramid's own level-0 copy (``pyramid(x).levels[0]``, read-only) is recognised by
+        identity, without hashing it again.
         """
         with self._cache_lock:
             for key, pyr in self._cache.items():
@@ -239,6 +239,7 @@ class DeepTracker:
                     self._cache.move_to_end(key)
                     return pyr
         own = np.array(gray, copy=True, order="C")  # hashed and kept: another thread may refill ``gray``
+        own.setflags(write=False)  # the identity lookup above relies on nobody writing to it
         key = hashlib.blake2b(own.data, digest_size=16, person=b"%dx%d" % own.shape[:2]).hexdigest()
         with self._cache_lock:
             pyr = self._cache.get(key)

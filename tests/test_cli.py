@@ -140,7 +140,7 @@ def test_unwritable_output_and_bad_arguments(folder, tmp_path, capsys):
     assert "--max-points" in capsys.readouterr().err
     assert cli.main(["track", str(folder), "--scale", "0"] + SMALL) == 2
     assert cli.main(["track", str(folder), "--model", "nope"] + SMALL) == 2
-    assert "--model: expected one of ['deeppt', 'deeppt_fast']" in capsys.readouterr().err
+    assert "--model: expected one of ['deeppt', 'deeppt_fast'], got 'nope'\n" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         cli.main(["track", str(folder), "--method", "sift"])
     assert exc.value.code == 2

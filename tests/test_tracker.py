@@ -175,6 +175,18 @@ def test_a_track_call_hashes_each_image_once(pair, points, monkeypatch):
     assert len(calls) == 2
     own = tracker.pyramid(pair[0]).levels[0]
     assert tracker.pyramid(own) is tracker.pyramid(pair[0].copy()) and len(calls) == 4
+    with pytest.raises(ValueError, match="read-only"):
+        own[0, 0] = 1  # what the identity lookup relies on
+
+
+def test_read_only_levels_raise_no_warnings(pair, points):
+    import warnings
+
+    tracker = DeepTracker(feature_budget_mb=1.0)  # the block path too: crops are views of read-only levels
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tracker.track(pair[0], pair[1], points[:50], max_level=2)
+        tracker.trackability(tracker.pyramid(pair[0]).levels[0])
 
 
 def test_strip_wise_detection_equals_whole_image():
