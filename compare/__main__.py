@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from .benchmark import evaluate, load_methods
 from .datasets import DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, write_default
-from .methods import DEFAULT_METHODS, METHOD_NAMES, MethodUnavailable, set_deep_weights
+from .methods import DEFAULT_METHODS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable, set_deep_weights
 from .report import markdown_tables, write_outputs
 
 __all__ = ["main", "build_parser", "DEFAULT_POINTS", "DEFAULT_POINTS_EMBEDDED"]
@@ -141,7 +141,7 @@ def _run(args, argv) -> int:
         return 2
     points = args.points or (DEFAULT_POINTS if given else DEFAULT_POINTS_EMBEDDED)
     weights = None
-    runs_deep = any(m.startswith("deep") and m != "deep_fast" for m in args.methods)  # what --weights changes
+    runs_deep = any(m.startswith("deep") and m not in PACKAGED_MODELS for m in args.methods)  # what --weights changes
     if args.weights is not None and not runs_deep:
         _log.warning("--weights %s: neither deep nor a variant of it among --methods, so it is not used",
                      args.weights)
@@ -184,7 +184,7 @@ def _run_with(args, argv, t0, given, points, weights) -> int:
         "unavailable": unavailable,
         "failed": failed,
         "deep_weights": weights,
-        "deep_fast_weights": _packaged_weights("deeppt_fast") if "deep_fast" in methods else None,
+        "deep_fast_weights": _packaged_weights(PACKAGED_MODELS["deep_fast"]) if "deep_fast" in methods else None,
         "points": points, "seed": args.seed, "max_motion": args.max_motion, "kitti_gt": args.kitti_gt,
         "datasets": [{"name": d.name, "root": "(generated)" if not given else str(d.root), "items": len(d.items)}
                      for d in datasets],

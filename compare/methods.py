@@ -44,7 +44,8 @@ from typing import Callable, Dict, Optional, Tuple
 import cv2
 import numpy as np
 
-__all__ = ["DEFAULT_METHODS", "LK_PARAMS", "METHOD_NAMES", "MethodUnavailable", "get_method", "to_gray",
+__all__ = ["DEFAULT_METHODS", "LK_PARAMS", "METHOD_NAMES", "PACKAGED_MODELS", "MethodUnavailable", "get_method",
+           "to_gray",
            "track_klt", "track_klt_fb", "track_dis", "track_deep", "track_deep_fast"]
 
 #: KLT parameters. OpenCV's ``lk_track.py`` uses ``winSize=(15, 15), maxLevel=2``; the project's
@@ -153,9 +154,13 @@ def track_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     return _call_deep(prev, next, pts, _DEEP_MODEL["model"])
 
 
+#: methods that always run packaged weights (``--weights`` does not change them): method -> model name
+PACKAGED_MODELS = {"deep_fast": "deeppt_fast"}
+
+
 def track_deep_fast(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     """:func:`track_deep` with the packaged lighter model ``"deeppt_fast"``."""
-    return _call_deep(prev, next, pts, "deeppt_fast")
+    return _call_deep(prev, next, pts, PACKAGED_MODELS["deep_fast"])
 
 
 def _call_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray, model) -> Result:

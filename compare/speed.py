@@ -36,7 +36,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .datasets.synthetic import render_kitti_pair
-from .methods import LK_PARAMS, MethodUnavailable, get_method
+from .methods import LK_PARAMS, PACKAGED_MODELS, MethodUnavailable, get_method
 
 __all__ = ["main", "make_frames", "make_points"]
 
@@ -48,7 +48,7 @@ MEMORY_TARGET_MB = 1500
 MEMORY_RUNS = (("deeppt", "auto"), ("deeppt", "fp32"), ("deeppt_fast", "auto"))  # (model, precision)
 TARGETS = {"video": 3.0, "cold": 6.0}  # issue 5: at most this many times KLT-FB
 METHODS = ("deep", "deep_fast", "klt_fb", "dis")
-DEEP_MODELS = {"deep": "deeppt", "deep_fast": "deeppt_fast"}  # method -> packaged model
+DEEP_MODELS = {"deep": "deeppt", **PACKAGED_MODELS}  # method -> packaged model
 
 
 def make_frames(size, n_frames: int, seed: int = 0, base: Optional[np.ndarray] = None) -> List[np.ndarray]:
