@@ -98,10 +98,14 @@ def correlate(query: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
     return torch.einsum("nc,nchw->nhw", query, window)
 
 
-def centre_on_peak(prob: torch.Tensor) -> torch.Tensor:
-    """Shift each ``(N, 37, 37)`` map so that its argmax sits at the centre (zero fill)."""
+def centre_on_peak(prob: torch.Tensor, peak: torch.Tensor | None = None) -> torch.Tensor:
+    """Shift each ``(N, 37, 37)`` map so that its argmax sits at the centre (zero fill).
+
+    ``peak`` ``(N,)``: the flat index of each map's argmax, when the caller already has it.
+    """
     n, h, w = prob.shape
-    peak = prob.flatten(1).argmax(1)
+    if peak is None:
+        peak = prob.flatten(1).max(1).indices  # max, not argmax: the same first index, several times faster
     py, px = peak // w, peak % w
     padded = F.pad(prob, (RADIUS, RADIUS, RADIUS, RADIUS))
     pw = w + 2 * RADIUS
@@ -125,8 +129,9 @@ class ScoreHead(nn.Module):
             nn.Linear(hidden // 2, 1),
         )
 
-    def forward(self, prob: torch.Tensor, peak_logit: torch.Tensor) -> torch.Tensor:
-        centred = centre_on_peak(prob).flatten(1)
+    def forward(self, prob: torch.Tensor, peak_logit: torch.Tensor, peak: torch.Tensor | None = None) -> torch.Tensor:
+        """``peak`` ``(N,)``: flat index of each map's argmax, if known (see :func:`centre_on_peak`)."""
+        centred = centre_on_peak(prob, peak).flatten(1)
         scale = torch.sign(peak_logit) * torch.log1p(peak_logit.abs())
         return self.net(torch.cat([centred, scale[:, None]], 1)).squeeze(1)
 
@@ -189,16 +194,17 @@ def gather_windows(feature_map: torch.Tensor, batch_index: torch.Tensor,
     return win, inside
 
 
-def subpixel_peak(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def subpixel_peak(logits: torch.Tensor, peak: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Argmax of each ``(N, 37, 37)`` map refined by a separable quadratic fit of the logits.
 
     Returns the peak's (x, y) offset from the window centre ``(N, 2)`` float and the integer
     argmax ``(N, 2)`` (x, y) in window coordinates. The fit is skipped (offset 0) on the window's
-    border and where the logits are not concave; it is clamped to +-0.5 px.
+    border and where the logits are not concave; it is clamped to +-0.5 px. ``peak`` ``(N,)``: the
+    flat index of each map's argmax, when the caller already has it.
     """
     n, h, w = logits.shape
-    flat = logits.flatten(1)
-    peak = flat.argmax(1)
+    if peak is None:
+        peak = logits.flatten(1).max(1).indices  # max, not argmax: the same first index, several times faster
     py, px = peak // w, peak % w
     idx = torch.arange(n, device=logits.device)
 

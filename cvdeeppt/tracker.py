@@ -304,20 +304,24 @@ class DeepTracker:
         q = torch.from_numpy(query).to(self.device)
         ctr = torch.from_numpy(centre).to(self.device)
         vec = prev_map[q[:, 1], q[:, 0]]  # (n, C)
+        cx, cy = centre[:, 0], centre[:, 1]
+        border = bool(((cx < RADIUS) | (cx >= w - RADIUS) | (cy < RADIUS) | (cy >= h - RADIUS)).any())
         offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
-        # row-major pixel index of every window position; positions off the map are clamped to it
-        # (and masked below)
-        xs, ys = ctr[:, 0, None] + offsets, ctr[:, 1, None] + offsets  # (n, 37)
-        idx = (ys.clamp(0, h - 1) * w)[:, :, None] + xs.clamp(0, w - 1)[:, None, :]  # (n, 37, 37)
+        if border:
+            # row-major pixel index of every window position; positions off the map are clamped to it
+            # (and masked below)
+            xs, ys = ctr[:, 0, None] + offsets, ctr[:, 1, None] + offsets  # (n, 37)
+            idx = ((ys.clamp(0, h - 1) * w)[:, :, None] + xs.clamp(0, w - 1)[:, None, :]).flatten(1)
+        else:  # every window on the map: the centre's index plus fixed offsets
+            idx = (ctr[:, 1] * w + ctr[:, 0])[:, None] + (offsets[:, None] * w + offsets[None, :]).flatten()
         flat = next_map.view(h * w, c)
         if h * w <= self.options["dense_pixels"]:
-            logits = (vec @ flat.T).gather(1, idx.flatten(1))
+            logits = (vec @ flat.T).gather(1, idx)
         else:
             windows = flat.index_select(0, idx.flatten()).view(len(q), WINDOW * WINDOW, c)
             logits = torch.bmm(windows, vec[:, :, None])[:, :, 0]
         logits = logits.float().view(-1, WINDOW, WINDOW)
-        cx, cy = centre[:, 0], centre[:, 1]
-        if ((cx < RADIUS) | (cx >= w - RADIUS) | (cy < RADIUS) | (cy >= h - RADIUS)).any():
+        if border:
             inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
             logits.masked_fill_(~inside, float("-inf"))
         return logits
@@ -325,7 +329,8 @@ class DeepTracker:
     def _search(self, prev_map, next_map, q, centre):
         """Match integer query pixels ``q`` (n, 2) in windows around ``centre`` (n, 2), one level.
 
-        Returns the sub-pixel positions found (n, 2) float64 and the logits (n, 37, 37).
+        Returns the sub-pixel positions found (n, 2) float64, the logits (n, 37, 37), and each map's
+        peak logit (n,) and its flat index in the window (n,).
         """
         lh, lw, _ = next_map.shape
         c = np.rint(centre)
@@ -342,8 +347,9 @@ class DeepTracker:
             take = np.minimum(np.arange(a, a + size), a + m - 1)
             parts.append(self._match(prev_map, next_map, qi[take], ci[take])[:m])
         logits = torch.cat(parts)
-        offset, _ = subpixel_peak(logits)
-        return c + offset.cpu().double().numpy(), logits
+        peak, at = logits.flatten(1).max(1)
+        offset, _ = subpixel_peak(logits, at)
+        return c + offset.cpu().double().numpy(), logits, peak, at
 
     @torch.inference_mode()
     def track(self, prev_gray: np.ndarray, next_gray: np.ndarray, points: np.ndarray,
@@ -598,29 +604,26 @@ class DeepTracker:
             hyps = [flow] if level == top or not (keep_initial and self.options["keep_initial"]) else [flow, initial]
             if level == 0:
                 hyps += extras
-            new, logits = self._search(prev_map, next_map, q, q + hyps[0] / s)
-            peak = logits.flatten(1).max(1).values
+            new, logits, peak, at = self._search(prev_map, next_map, q, q + hyps[0] / s)
             for hyp in hyps[1:]:
                 # only where this window differs from the first one's (same centre: same result)
                 sub = np.flatnonzero((np.rint(q + hyp / s) != np.rint(q + hyps[0] / s)).any(1))
                 if len(sub) == 0:
                     continue
-                new_h, logits_h = self._search(prev_map, next_map, q[sub], q[sub] + hyp[sub] / s)
-                peak_h = logits_h.flatten(1).max(1).values
+                new_h, logits_h, peak_h, at_h = self._search(prev_map, next_map, q[sub], q[sub] + hyp[sub] / s)
                 better = (peak_h > peak[sub]).cpu().numpy()
                 win = torch.from_numpy(sub[better]).to(peak.device)
                 new[sub[better]] = new_h[better]
-                logits[win] = logits_h[torch.from_numpy(better).to(peak.device)]
-                peak[win] = peak_h[torch.from_numpy(better).to(peak.device)]
+                better_t = torch.from_numpy(better).to(peak.device)
+                logits[win], peak[win], at[win] = logits_h[better_t], peak_h[better_t], at_h[better_t]
             # flow of the point itself: the query pixel's motion applied to the sub-pixel position
             flow = (new - q) * s
         prob = torch.softmax(logits.flatten(1), 1).view_as(logits)
-        peak = logits.flatten(1).max(1).values
-        sc = torch.sigmoid(self.net.score(prob, peak)).cpu().numpy().astype(np.float32)
+        sc = torch.sigmoid(self.net.score(prob, peak, at)).cpu().numpy().astype(np.float32)
         est = p + flow
-        _, peak_xy = subpixel_peak(logits)
-        peak_xy = peak_xy.cpu().numpy()
-        on_border = (peak_xy == 0).any(1) | (peak_xy == WINDOW - 1).any(1)
+        at = at.cpu().numpy()
+        peak_x, peak_y = at % WINDOW, at // WINDOW
+        on_border = (peak_x == 0) | (peak_x == WINDOW - 1) | (peak_y == 0) | (peak_y == WINDOW - 1)
         return est, sc, on_border
 
     def _klt_flow(self, prev_gray, next_gray, p, initial, max_level, win_size, criteria):

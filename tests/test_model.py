@@ -73,6 +73,11 @@ def test_subpixel_peak_recovers_a_quadratic_maximum():
     expect = torch.tensor(true) - RADIUS
     assert torch.allclose(offset, expect, atol=1e-4)
     assert peak.tolist() == [[24, 11], [18, 18], [3, 31]]
+    # the caller's flat argmax gives the same answer; ties go to the first maximum, as argmax
+    given = subpixel_peak(maps, maps.flatten(1).argmax(1))
+    assert torch.equal(given[0], offset) and torch.equal(given[1], peak)
+    flat = torch.zeros(1, WINDOW, WINDOW)
+    assert subpixel_peak(flat)[1].tolist() == [[0, 0]]
 
 
 def test_centre_on_peak_moves_the_argmax_to_the_centre():
@@ -83,6 +88,7 @@ def test_centre_on_peak_moves_the_argmax_to_the_centre():
     c = centre_on_peak(prob)
     assert c[0, RADIUS, RADIUS] == 1.0 and c[0, RADIUS + 1, RADIUS] == 0.5 and c[0].sum() == 1.5
     assert torch.equal(c[1], prob[1])
+    assert torch.equal(centre_on_peak(prob, prob.flatten(1).argmax(1)), c)
 
 
 def test_heads_shapes():
