@@ -9,7 +9,8 @@ frames, so a busy moment slows them all; the ratios are what to read. Both packa
    last call's ``next``: Deep-PT reuses that frame's cached features) and cold (nothing cached),
    with the ratio to KLT-FB and points per second;
 2. where Deep-PT's cold call spends its time, per model and precision (the default ``auto``, and
-   ``fp32`` for ``deeppt``);
+   ``fp32`` for ``deeppt``), and where a video-mode call does, by section (tower, window searches,
+   Lucas-Kanade, neighbour lookups, the rest), per model;
 3. video-mode cost against the number of points (100 to 10 000) and the image size
    (320x240 to 1920x1080), with the growth exponent (1 = linear);
 4. the peak resident memory of a fresh process tracking 10 000 points on a 1920x1080 pair, per
@@ -49,6 +50,13 @@ MEMORY_RUNS = (("deeppt", "auto"), ("deeppt", "fp32"), ("deeppt_fast", "auto")) 
 TARGETS = {"video": 3.0, "cold": 6.0}  # issue 5: at most this many times KLT-FB
 METHODS = ("deep", "deep_fast", "klt_fb", "dis")
 DEEP_MODELS = {"deep": "deeppt", **PACKAGED_MODELS}  # method -> packaged model
+#: sections of a video-mode call -> the DeepTracker methods timed for them (none calls another)
+SECTIONS = {
+    "tower": ("features",),
+    "window searches": ("_search",),
+    "Lucas-Kanade": ("_refine", "_min_eig"),
+    "neighbour lookups": ("_neighbour_flow",),
+}
 
 
 def make_frames(size, n_frames: int, seed: int = 0, base: Optional[np.ndarray] = None) -> List[np.ndarray]:
@@ -130,6 +138,48 @@ def _profile(frames, pts, runs) -> Dict[str, Dict[str, float]]:
         row["match_score_refine"] = time.perf_counter() - t0
         row["total"] = row["tower_prev"] + row["tower_next"] + row["match_score_refine"]
         out[f"{model} {prec}"] = row
+    return out
+
+
+def _timed(fn: Callable, spent: Dict[str, float], section: str) -> Callable:
+    def run(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            spent[section] += time.perf_counter() - t0
+    return run
+
+
+def _sections(frames, pts, models) -> Dict[str, Dict[str, float]]:
+    """Seconds per video-mode call by :data:`SECTIONS` (and the rest), per packaged model.
+
+    The tracker's own methods are wrapped with timers on one instance; the first call (which fills
+    the cache) is not counted.
+    """
+    from cvdeeppt import DeepTracker
+
+    kw = dict(max_level=LK_PARAMS["maxLevel"], win_size=LK_PARAMS["winSize"], criteria=LK_PARAMS["criteria"])
+    p = pts.reshape(-1, 2)
+    out = {}
+    for model in models:
+        tr = DeepTracker(model)
+        spent = dict.fromkeys(SECTIONS, 0.0)
+        for section, names in SECTIONS.items():
+            for name in names:
+                setattr(tr, name, _timed(getattr(tr, name), spent, section))
+        tr.track(frames[0], frames[1], p, **kw)
+        spent.update(dict.fromkeys(SECTIONS, 0.0))
+        total = 0.0
+        for i in range(2, len(frames)):
+            t0 = time.perf_counter()
+            tr.track(frames[i - 1], frames[i], p, **kw)
+            total += time.perf_counter() - t0
+        calls = len(frames) - 2
+        row = {k: v / calls for k, v in spent.items()}
+        row["the rest"] = total / calls - sum(row.values())
+        row["total"] = total / calls
+        out[model] = row
     return out
 
 
@@ -248,6 +298,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         result["headline"] = {"size": size, "points": n, **head}
         runs = [("deeppt", "auto"), ("deeppt_fast", "auto")] + ([] if args.quick else [("deeppt", "fp32")])
         result["profile"] = _profile(frames, pts, runs)
+        result["sections"] = _sections(frames, pts, list(DEEP_MODELS.values()))
         by_points = {}
         for k in counts:
             by_points[k] = _time_sequence(methods, frames, make_points(frames[0], k), bar, cold=False)
@@ -300,6 +351,10 @@ def report(result: dict, sizes, counts) -> str:
             for stage in ("tower_prev", "tower_next", "match_score_refine", "total")]
     parts.append("\n### Deep-PT cold call, by stage (ms)\n\n"
                  + _table(["stage"] + [f"{p} ({prof[p]['dtype']})" for p in prof], rows))
+    sec = result["sections"]
+    rows = [[name] + [_fmt_ms(sec[m][name]) for m in sec] for name in next(iter(sec.values()))]
+    parts.append(f"\n### Deep-PT video-mode call, by section (ms; mean of {result['repeats']} calls)\n\n"
+                 + _table(["section"] + list(sec), rows))
     for key, title, label in (("by_points", "points", "points"), ("by_size", "image size", "size")):
         data = result[key]
         keys = list(data)
