@@ -294,43 +294,37 @@ class DeepTracker:
     # -- tracking --------------------------------------------------------------------------------
     @torch.inference_mode()
     def _match(self, prev_map, next_map, query, centre):
-        """Score maps ``(n, 37, 37)`` of integer query pixels against windows around integer centres.
+        """Logits ``(n, 37 * 37)`` (the maps' dtype) of integer query pixels against windows around
+        integer centres; window positions off the map hold the value at the nearest pixel on it
+        (:meth:`_search` masks them).
 
-        The same numbers as :func:`~cvdeeppt.model.gather_windows` + :func:`~cvdeeppt.model.correlate`
-        (-inf outside the map), without materialising ``(n, C, 37, 37)`` windows: small maps are
-        correlated densely with every query, large ones gathered row-major from the channels-last map.
+        Windows are not materialised as ``(n, C, 37, 37)``: small maps are correlated densely with
+        every query, large ones gathered row-major from the channels-last map.
         """
         h, w, c = next_map.shape
         q = torch.from_numpy(query).to(self.device)
         ctr = torch.from_numpy(centre).to(self.device)
         vec = prev_map[q[:, 1], q[:, 0]]  # (n, C)
         cx, cy = centre[:, 0], centre[:, 1]
-        border = bool(((cx < RADIUS) | (cx >= w - RADIUS) | (cy < RADIUS) | (cy >= h - RADIUS)).any())
         offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
-        if border:
-            # row-major pixel index of every window position; positions off the map are clamped to it
-            # (and masked below)
+        if ((cx < RADIUS) | (cx >= w - RADIUS) | (cy < RADIUS) | (cy >= h - RADIUS)).any():
+            # row-major pixel index of every window position, clamped to the map
             xs, ys = ctr[:, 0, None] + offsets, ctr[:, 1, None] + offsets  # (n, 37)
             idx = ((ys.clamp(0, h - 1) * w)[:, :, None] + xs.clamp(0, w - 1)[:, None, :]).flatten(1)
         else:  # every window on the map: the centre's index plus fixed offsets
             idx = (ctr[:, 1] * w + ctr[:, 0])[:, None] + (offsets[:, None] * w + offsets[None, :]).flatten()
         flat = next_map.view(h * w, c)
         if h * w <= self.options["dense_pixels"]:
-            logits = (vec @ flat.T).gather(1, idx)
-        else:
-            windows = flat.index_select(0, idx.flatten()).view(len(q), WINDOW * WINDOW, c)
-            logits = torch.bmm(windows, vec[:, :, None])[:, :, 0]
-        logits = logits.float().view(-1, WINDOW, WINDOW)
-        if border:
-            inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
-            logits.masked_fill_(~inside, float("-inf"))
-        return logits
+            return (vec @ flat.T).gather(1, idx)
+        windows = flat.index_select(0, idx.flatten()).view(len(q), WINDOW * WINDOW, c)
+        return torch.bmm(windows, vec[:, :, None])[:, :, 0]
 
     def _search(self, prev_map, next_map, q, centre):
         """Match integer query pixels ``q`` (n, 2) in windows around ``centre`` (n, 2), one level.
 
-        Returns the sub-pixel positions found (n, 2) float64, the logits (n, 37, 37), and each map's
-        peak logit (n,) and its flat index in the window (n,).
+        Returns the sub-pixel positions found (n, 2) float64, the logits (n, 37, 37) float32 (the
+        numbers of :func:`~cvdeeppt.model.gather_windows` + :func:`~cvdeeppt.model.correlate`, -inf
+        off the map), and each map's peak logit (n,) and its flat index in the window (n,).
         """
         lh, lw, _ = next_map.shape
         c = np.rint(centre)
@@ -338,15 +332,23 @@ class DeepTracker:
         c[:, 1] = np.clip(c[:, 1], -RADIUS, lh - 1 + RADIUS)
         chunk = self.options["chunk"]
         qi, ci = q.astype(np.int64), c.astype(np.int64)
-        parts = []
-        for a in range(0, len(q), chunk):
-            m = min(chunk, len(q) - a)
+        n = len(q)
+        logits = torch.empty((n, WINDOW, WINDOW), dtype=torch.float32, device=self.device)
+        offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
+        for a in range(0, n, chunk):
+            m = min(chunk, n - a)
             # padded (repeating the last point) to a multiple of 16, at most ``chunk``: few distinct shapes,
             # so oneDNN reuses its compiled kernels instead of building new ones for every chunk size
             size = min(chunk, -(-m // 16) * 16)
             take = np.minimum(np.arange(a, a + size), a + m - 1)
-            parts.append(self._match(prev_map, next_map, qi[take], ci[take])[:m])
-        logits = torch.cat(parts)
+            out = logits[a:a + m]
+            out.view(m, -1).copy_(self._match(prev_map, next_map, qi[take], ci[take])[:m])  # to float32
+            cx, cy = ci[a:a + m, 0], ci[a:a + m, 1]
+            if ((cx < RADIUS) | (cx >= lw - RADIUS) | (cy < RADIUS) | (cy >= lh - RADIUS)).any():
+                xs = torch.from_numpy(cx).to(self.device)[:, None] + offsets
+                ys = torch.from_numpy(cy).to(self.device)[:, None] + offsets
+                inside = ((ys >= 0) & (ys < lh))[:, :, None] & ((xs >= 0) & (xs < lw))[:, None, :]
+                out.masked_fill_(~inside, float("-inf"))  # windows reaching off the map: -inf there
         peak, at = logits.flatten(1).max(1)
         offset, _ = subpixel_peak(logits, at)
         return c + offset.cpu().double().numpy(), logits, peak, at

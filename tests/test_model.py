@@ -109,13 +109,14 @@ def test_tracker_matching_equals_training_correlation(dense_pixels):
     prev_map, next_map = torch.randn(30, 40, 8, generator=g), torch.randn(30, 40, 8, generator=g)
     query = np.array([[5, 7], [39, 29], [0, 0]])
     centre = np.array([[20, 15], [-18, 3], [45, 35]])  # inside, half outside, mostly outside
-    logits = tracker._match(prev_map, next_map, query, centre)
+    _, logits, peak, at = tracker._search(prev_map, next_map, query, centre.astype(np.float64))
     win, inside = gather_windows(next_map.permute(2, 0, 1)[None], torch.zeros(3, dtype=torch.long),
                                  torch.from_numpy(centre))
     vec = prev_map[torch.from_numpy(query[:, 1]), torch.from_numpy(query[:, 0])]
     ref = correlate(vec, win).masked_fill(~inside, float("-inf"))
     assert torch.equal(torch.isinf(logits), torch.isinf(ref))
     assert torch.allclose(logits[inside], ref[inside], atol=1e-5)
+    assert torch.equal(peak, logits.flatten(1).max(1).values) and torch.equal(at, logits.flatten(1).argmax(1))
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
