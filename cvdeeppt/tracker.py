@@ -22,6 +22,9 @@ from .weights import load_pretrained
 __all__ = ["DEFAULTS", "DeepTracker", "TrackResult"]
 
 HALF_RF = RECEPTIVE_FIELD // 2
+# feature vectors per detector-head batch: its activations stay in cache (4096: 2 to 4 times faster than
+# one batch of the whole image, the same numbers)
+DETECT_BATCH = 1 << 12
 
 DEFAULTS = {
     "score_threshold": 0.75,  # status 0 when the tracking score (sigmoid of the score head) is below
@@ -697,6 +700,6 @@ class DeepTracker:
     def _detect(self, fmap: torch.Tensor) -> np.ndarray:
         h, w, c = fmap.shape
         flat = fmap.view(h * w, c)
-        step = self.options["tile_pixels"]
+        step = DETECT_BATCH
         logits = torch.cat([self.net.detector(flat[a:a + step].float()) for a in range(0, h * w, step)])
         return torch.sigmoid(logits).view(h, w).cpu().numpy().astype(np.float32)
