@@ -11,9 +11,11 @@ frames, so a busy moment slows them all; the ratios are what to read. Both packa
 2. where Deep-PT's cold call spends its time, per model and precision (the default ``auto``, and
    ``fp32`` for ``deeppt``), and where a video-mode call does, by section (tower, window searches,
    Lucas-Kanade, neighbour lookups, the rest), per model;
-3. video-mode cost against the number of points (100 to 10 000) and the image size
+3. detection on one new 1242x375 frame: ``goodFeaturesToTrackDeep`` (tower and detector head) per
+   model against ``cv2.goodFeaturesToTrack``;
+4. video-mode cost against the number of points (100 to 10 000) and the image size
    (320x240 to 1920x1080), with the growth exponent (1 = linear);
-4. the peak resident memory of a fresh process tracking 10 000 points on a 1920x1080 pair, per
+5. the peak resident memory of a fresh process tracking 10 000 points on a 1920x1080 pair, per
    model and precision.
 
 Frames are rendered (``compare.datasets.synthetic``: a KITTI-like street scene, zoomed a little
@@ -46,6 +48,7 @@ POINTS = (100, 300, 1000, 3000, 10000)
 HEADLINE = ((1242, 375), 1000)
 MEMORY_CASE = ((1920, 1080), 10000)
 MEMORY_TARGET_MB = 1500
+DETECT_CORNERS = 1000
 MEMORY_RUNS = (("deeppt", "auto"), ("deeppt", "fp32"), ("deeppt_fast", "auto"))  # (model, precision)
 TARGETS = {"video": 3.0, "cold": 6.0}  # issue 5: at most this many times KLT-FB
 METHODS = ("deep", "deep_fast", "klt_fb", "dis")
@@ -183,6 +186,24 @@ def _sections(frames, pts, models) -> Dict[str, Dict[str, float]]:
     return out
 
 
+def _detection(frames) -> Dict[str, float]:
+    """Median seconds of one detection of up to 1000 corners per frame: cv2's and Deep-PT's per model
+    (features not cached: each frame is new to the detector)."""
+    import cvdeeppt
+
+    times: Dict[str, list] = {"cv2": [], **{m: [] for m in DEEP_MODELS.values()}}
+    for frame in frames:
+        t0 = time.perf_counter()
+        cv2.goodFeaturesToTrack(frame, DETECT_CORNERS, 0.01, 7)
+        times["cv2"].append(time.perf_counter() - t0)
+        for model in DEEP_MODELS.values():
+            _clear_deep_cache(model)
+            t0 = time.perf_counter()
+            cvdeeppt.goodFeaturesToTrackDeep(frame, DETECT_CORNERS, 0.01, 7, model=model)
+            times[model].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
 def _peak_rss_mb() -> float:
     """This process's peak resident set (VmHWM: it starts afresh at exec, unlike ru_maxrss, which a
     child inherits from a large parent on Linux)."""
@@ -299,6 +320,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         runs = [("deeppt", "auto"), ("deeppt_fast", "auto")] + ([] if args.quick else [("deeppt", "fp32")])
         result["profile"] = _profile(frames, pts, runs)
         result["sections"] = _sections(frames, pts, list(DEEP_MODELS.values()))
+        # warm: each model's first detection pays oneDNN's set-up for the detector's shapes
+        _detection(frames[:1])
+        result["detection"] = _detection(frames[1:])
+        result["detection_frames"] = len(frames) - 1
         by_points = {}
         for k in counts:
             by_points[k] = _time_sequence(methods, frames, make_points(frames[0], k), bar, cold=False)
@@ -355,6 +380,12 @@ def report(result: dict, sizes, counts) -> str:
     rows = [[name] + [_fmt_ms(sec[m][name]) for m in sec] for name in next(iter(sec.values()))]
     parts.append(f"\n### Deep-PT video-mode call, by section (ms; mean of {result['repeats']} calls)\n\n"
                  + _table(["section"] + list(sec), rows))
+    det = result["detection"]
+    rows = [["cv2.goodFeaturesToTrack" if k == "cv2" else f"goodFeaturesToTrackDeep, {k}", _fmt_ms(v),
+             f"{v / det['cv2']:.1f}"] for k, v in det.items()]
+    parts.append(f"\n### Detection: {h['size'][0]}x{h['size'][1]}, up to {DETECT_CORNERS} corners, a new frame "
+                 f"(median of {result['detection_frames']} frames)\n\n"
+                 + _table(["detector", "ms", "x cv2"], rows))
     for key, title, label in (("by_points", "points", "points"), ("by_size", "image size", "size")):
         data = result[key]
         keys = list(data)

@@ -26,11 +26,12 @@ def test_growth_exponent():
 def test_quick_run_prints_and_writes_every_table(tmp_path, capsys):
     assert speed.main(["--quick", "--out", str(tmp_path)]) == 0
     text = capsys.readouterr().out
-    for title in ("Per call: 1242x375, 1000 points", "by stage", "by section", "against points",
-                  "against image size"):
+    for title in ("Per call: 1242x375, 1000 points", "by stage", "by section", "Detection: 1242x375",
+                  "against points", "against image size"):
         assert title in text
     result = json.loads((tmp_path / "speed.json").read_text())
     assert set(result["sections"]) == {"deeppt", "deeppt_fast"}
+    assert set(result["detection"]) == {"cv2", "deeppt", "deeppt_fast"} and min(result["detection"].values()) > 0
     for row in result["sections"].values():  # every timed section ran, and they add up to the call
         assert all(row[name] > 0 for name in speed.SECTIONS)
         assert sum(v for k, v in row.items() if k != "total") == pytest.approx(row["total"])
