@@ -11,8 +11,8 @@ frames, so a busy moment slows them all; the ratios are what to read. Both packa
 2. where Deep-PT's cold call spends its time, per model and precision (the default ``auto``, and
    ``fp32`` for ``deeppt``), and where a video-mode call does, by section (tower, window searches,
    Lucas-Kanade, neighbour lookups, the rest), per model;
-3. detection on one new 1242x375 frame: ``goodFeaturesToTrackDeep`` (tower and detector head) per
-   model against ``cv2.goodFeaturesToTrack``;
+3. detection on new 1242x375 frames (the median over the headline's frames): ``goodFeaturesToTrackDeep``
+   (tower and detector head) per model against ``cv2.goodFeaturesToTrack``;
 4. video-mode cost against the number of points (100 to 10 000) and the image size
    (320x240 to 1920x1080), with the growth exponent (1 = linear);
 5. the peak resident memory of a fresh process tracking 10 000 points on a 1920x1080 pair, per
@@ -53,7 +53,10 @@ MEMORY_RUNS = (("deeppt", "auto"), ("deeppt", "fp32"), ("deeppt_fast", "auto")) 
 TARGETS = {"video": 3.0, "cold": 6.0}  # issue 5: at most this many times KLT-FB
 METHODS = ("deep", "deep_fast", "klt_fb", "dis")
 DEEP_MODELS = {"deep": "deeppt", **PACKAGED_MODELS}  # method -> packaged model
-#: sections of a video-mode call -> the DeepTracker methods timed for them (none calls another)
+#: sections of a video-mode call -> the DeepTracker methods timed for them (none calls another): the
+#: tower of the new image; every window search (the neighbour search's too); OpenCV's Lucas-Kanade
+#: calls of the refinement and the texture measure, with the refinement's local normalisation; the
+#: nearest-neighbour lookups (neighbour search, fallback)
 SECTIONS = {
     "tower": ("features",),
     "window searches": ("_search",),
@@ -378,7 +381,8 @@ def report(result: dict, sizes, counts) -> str:
                  + _table(["stage"] + [f"{p} ({prof[p]['dtype']})" for p in prof], rows))
     sec = result["sections"]
     rows = [[name] + [_fmt_ms(sec[m][name]) for m in sec] for name in next(iter(sec.values()))]
-    parts.append(f"\n### Deep-PT video-mode call, by section (ms; mean of {result['repeats']} calls)\n\n"
+    calls = f"{result['repeats']} call" + ("s" if result["repeats"] > 1 else "")
+    parts.append(f"\n### Deep-PT video-mode call, by section (ms; mean of {calls})\n\n"
                  + _table(["section"] + list(sec), rows))
     det = result["detection"]
     rows = [["cv2.goodFeaturesToTrack" if k == "cv2" else f"goodFeaturesToTrackDeep, {k}", _fmt_ms(v),

@@ -98,14 +98,10 @@ def correlate(query: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
     return torch.einsum("nc,nchw->nhw", query, window)
 
 
-def centre_on_peak(prob: torch.Tensor, peak: torch.Tensor | None = None) -> torch.Tensor:
-    """Shift each ``(N, 37, 37)`` map so that its argmax sits at the centre (zero fill).
-
-    ``peak`` ``(N,)``: the flat index of each map's argmax, when the caller already has it.
-    """
+def centre_on_peak(prob: torch.Tensor) -> torch.Tensor:
+    """Shift each ``(N, 37, 37)`` map so that its argmax sits at the centre (zero fill)."""
     n, h, w = prob.shape
-    if peak is None:
-        peak = prob.flatten(1).max(1).indices  # max, not argmax: the same first index, several times faster
+    peak = prob.flatten(1).max(1).indices  # max, not argmax: the same first index, several times faster
     py, px = peak // w, peak % w
     padded = F.pad(prob, (RADIUS, RADIUS, RADIUS, RADIUS))
     pw = w + 2 * RADIUS
@@ -129,9 +125,8 @@ class ScoreHead(nn.Module):
             nn.Linear(hidden // 2, 1),
         )
 
-    def forward(self, prob: torch.Tensor, peak_logit: torch.Tensor, peak: torch.Tensor | None = None) -> torch.Tensor:
-        """``peak`` ``(N,)``: flat index of each map's argmax, if known (see :func:`centre_on_peak`)."""
-        centred = centre_on_peak(prob, peak).flatten(1)
+    def forward(self, prob: torch.Tensor, peak_logit: torch.Tensor) -> torch.Tensor:
+        centred = centre_on_peak(prob).flatten(1)
         scale = torch.sign(peak_logit) * torch.log1p(peak_logit.abs())
         return self.net(torch.cat([centred, scale[:, None]], 1)).squeeze(1)
 

@@ -22,8 +22,8 @@ from .weights import load_pretrained
 __all__ = ["DEFAULTS", "DeepTracker", "TrackResult"]
 
 HALF_RF = RECEPTIVE_FIELD // 2
-# feature vectors per detector-head batch: its activations stay in cache (4096: 2 to 4 times faster than
-# one batch of the whole image, the same numbers)
+# feature vectors per detector-head batch on the CPU: its activations stay in cache (4096: 2 to 4 times
+# faster than batches of ``tile_pixels``, the same numbers); other devices take ``tile_pixels``
 DETECT_BATCH = 1 << 12
 
 DEFAULTS = {
@@ -325,8 +325,8 @@ class DeepTracker:
     def _search(self, prev_map, next_map, q, centre):
         """Match integer query pixels ``q`` (n, 2) in windows around ``centre`` (n, 2), one level.
 
-        Returns the sub-pixel positions found (n, 2) float64, the logits (n, 37, 37) float32 (the
-        numbers of :func:`~cvdeeppt.model.gather_windows` + :func:`~cvdeeppt.model.correlate`, -inf
+        Returns the sub-pixel positions found (n, 2) float64, the logits (n, 37, 37) float32 (those of
+        :func:`~cvdeeppt.model.gather_windows` + :func:`~cvdeeppt.model.correlate` up to rounding, -inf
         off the map), and each map's peak logit (n,) and its flat index in the window (n,).
         """
         lh, lw, _ = next_map.shape
@@ -624,7 +624,9 @@ class DeepTracker:
             # flow of the point itself: the query pixel's motion applied to the sub-pixel position
             flow = (new - q) * s
         prob = torch.softmax(logits.flatten(1), 1).view_as(logits)
-        sc = torch.sigmoid(self.net.score(prob, peak, at)).cpu().numpy().astype(np.float32)
+        # (the score head centres on the probabilities' argmax, as in training: where two logits round to
+        # the same probability it can differ from ``at``)
+        sc = torch.sigmoid(self.net.score(prob, peak)).cpu().numpy().astype(np.float32)
         est = p + flow
         at = at.cpu().numpy()
         peak_x, peak_y = at % WINDOW, at // WINDOW
@@ -700,6 +702,6 @@ class DeepTracker:
     def _detect(self, fmap: torch.Tensor) -> np.ndarray:
         h, w, c = fmap.shape
         flat = fmap.view(h * w, c)
-        step = DETECT_BATCH
+        step = DETECT_BATCH if self.device.type == "cpu" else self.options["tile_pixels"]
         logits = torch.cat([self.net.detector(flat[a:a + step].float()) for a in range(0, h * w, step)])
         return torch.sigmoid(logits).view(h, w).cpu().numpy().astype(np.float32)

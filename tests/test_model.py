@@ -76,8 +76,9 @@ def test_subpixel_peak_recovers_a_quadratic_maximum():
     # the caller's flat argmax gives the same answer; ties go to the first maximum, as argmax
     given = subpixel_peak(maps, maps.flatten(1).argmax(1))
     assert torch.equal(given[0], offset) and torch.equal(given[1], peak)
-    flat = torch.zeros(1, WINDOW, WINDOW)
-    assert subpixel_peak(flat)[1].tolist() == [[0, 0]]
+    tied = torch.zeros(1, WINDOW, WINDOW)
+    tied.view(-1)[[1000, 37]] = 1.0  # two equal maxima: the first in row-major order wins
+    assert subpixel_peak(tied)[1].tolist() == [[0, 1]]
 
 
 def test_centre_on_peak_moves_the_argmax_to_the_centre():
@@ -88,7 +89,6 @@ def test_centre_on_peak_moves_the_argmax_to_the_centre():
     c = centre_on_peak(prob)
     assert c[0, RADIUS, RADIUS] == 1.0 and c[0, RADIUS + 1, RADIUS] == 0.5 and c[0].sum() == 1.5
     assert torch.equal(c[1], prob[1])
-    assert torch.equal(centre_on_peak(prob, prob.flatten(1).argmax(1)), c)
 
 
 def test_heads_shapes():
@@ -117,6 +117,25 @@ def test_tracker_matching_equals_training_correlation(dense_pixels):
     assert torch.equal(torch.isinf(logits), torch.isinf(ref))
     assert torch.allclose(logits[inside], ref[inside], atol=1e-5)
     assert torch.equal(peak, logits.flatten(1).max(1).values) and torch.equal(at, logits.flatten(1).argmax(1))
+
+
+@pytest.mark.parametrize("dense_pixels", [0, 1 << 20], ids=["gathered", "dense"])
+def test_search_chunks_mixing_interior_and_border_windows(dense_pixels):
+    """Chunks of two: all windows on the map, one reaching off it, a last chunk of one."""
+    tracker = DeepTracker(_model(), precision="fp32", dense_pixels=dense_pixels, chunk=2)
+    g = torch.Generator().manual_seed(2)
+    prev_map, next_map = torch.randn(70, 80, 8, generator=g), torch.randn(70, 80, 8, generator=g)
+    query = np.array([[5, 7], [60, 50], [30, 30], [79, 69], [40, 20]])
+    centre = np.array([[40, 35], [25, 30], [50, 40], [70, 10], [30, 45]])
+    _, logits, peak, at = tracker._search(prev_map, next_map, query, centre.astype(np.float64))
+    win, inside = gather_windows(next_map.permute(2, 0, 1)[None], torch.zeros(5, dtype=torch.long),
+                                 torch.from_numpy(centre))
+    vec = prev_map[torch.from_numpy(query[:, 1]), torch.from_numpy(query[:, 0])]
+    ref = correlate(vec, win).masked_fill(~inside, float("-inf"))
+    assert inside[[0, 1, 2, 4]].all() and not inside[3].all()
+    assert torch.equal(torch.isinf(logits), torch.isinf(ref))
+    assert torch.allclose(logits[inside], ref[inside], atol=1e-5)
+    assert torch.equal(at, logits.flatten(1).argmax(1))
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])

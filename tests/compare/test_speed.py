@@ -32,9 +32,9 @@ def test_quick_run_prints_and_writes_every_table(tmp_path, capsys):
     result = json.loads((tmp_path / "speed.json").read_text())
     assert set(result["sections"]) == {"deeppt", "deeppt_fast"}
     assert set(result["detection"]) == {"cv2", "deeppt", "deeppt_fast"} and min(result["detection"].values()) > 0
-    for row in result["sections"].values():  # every timed section ran, and they add up to the call
+    for row in result["sections"].values():  # every timed section ran, and no two overlap
         assert all(row[name] > 0 for name in speed.SECTIONS)
-        assert sum(v for k, v in row.items() if k != "total") == pytest.approx(row["total"])
+        assert 0 <= row["the rest"] < row["total"]
     for mode in ("video", "cold"):
         assert set(result["headline"][mode]) == {"deep", "deep_fast", "klt_fb", "dis"}
         assert all(t > 0 for t in result["headline"][mode].values())
