@@ -228,6 +228,7 @@ class DeepTracker:
         self.tower = _Tower(net.tower, self.device, self.dtype)
         self._cache: OrderedDict[str, _Pyramid] = OrderedDict()
         self._cache_lock = threading.Lock()
+        self._scratch = threading.local()  # per-thread reusable buffers (see _window_buffer)
 
     # -- features --------------------------------------------------------------------------------
     def pyramid(self, gray: np.ndarray) -> _Pyramid:
@@ -310,18 +311,35 @@ class DeepTracker:
         vec = prev_map[q[:, 1], q[:, 0]]  # (n, C)
         cx, cy = centre[:, 0], centre[:, 1]
         offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
-        if ((cx < RADIUS) | (cx >= w - RADIUS) | (cy < RADIUS) | (cy >= h - RADIUS)).any():
-            # row-major pixel index of every window position, clamped to the map
+        border = bool(((cx < RADIUS) | (cx >= w - RADIUS) | (cy < RADIUS) | (cy >= h - RADIUS)).any())
+        flat = next_map.view(h * w, c)
+        dense = h * w <= self.options["dense_pixels"]
+        if border:  # row-major pixel index of every window position, clamped to the map
             xs, ys = ctr[:, 0, None] + offsets, ctr[:, 1, None] + offsets  # (n, 37)
             idx = ((ys.clamp(0, h - 1) * w)[:, :, None] + xs.clamp(0, w - 1)[:, None, :]).flatten(1)
-        else:  # every window on the map: the centre's index plus fixed offsets
+        elif dense:  # every window on the map: the centre's index plus fixed offsets
             idx = (ctr[:, 1] * w + ctr[:, 0])[:, None] + (offsets[:, None] * w + offsets[None, :]).flatten()
-        flat = next_map.view(h * w, c)
-        if h * w <= self.options["dense_pixels"]:
+        if dense:
             return (vec @ flat.T).gather(1, idx)
-        windows = flat.index_select(0, idx.flatten()).view(len(q), WINDOW * WINDOW, c)
-        return torch.bmm(windows, vec[:, :, None])[:, :, 0]
+        windows = self._window_buffer(len(q), c, next_map.dtype)  # (n * 37, 37 * C)
+        if border:
+            torch.index_select(flat, 0, idx.flatten(), out=windows.view(-1, c))
+        else:  # each window row is 37 consecutive pixels of the map: copied as one run
+            runs = flat.as_strided((h * w - 2 * RADIUS, WINDOW * c), (c, 1))
+            torch.index_select(runs, 0, ((ctr[:, 1, None] + offsets) * w + ctr[:, 0, None] - RADIUS).flatten(),
+                               out=windows)
+        return torch.bmm(windows.view(len(q), WINDOW * WINDOW, c), vec[:, :, None])[:, :, 0]
 
+    def _window_buffer(self, n: int, c: int, dtype: torch.dtype) -> torch.Tensor:
+        """This thread's scratch block for ``n`` gathered windows ``(n * 37, 37 * c)``, reused between
+        chunks and calls (a fresh block per chunk costs page faults)."""
+        buf = getattr(self._scratch, "windows", None)
+        if buf is None or buf.dtype != dtype or buf.device != self.device or buf.numel() < n * WINDOW * WINDOW * c:
+            buf = torch.empty(max(n, self.options["chunk"]) * WINDOW * WINDOW * c, dtype=dtype, device=self.device)
+            self._scratch.windows = buf
+        return buf[:n * WINDOW * WINDOW * c].view(n * WINDOW, WINDOW * c)
+
+    @torch.inference_mode()
     def _search(self, prev_map, next_map, q, centre):
         """Match integer query pixels ``q`` (n, 2) in windows around ``centre`` (n, 2), one level.
 
@@ -338,20 +356,28 @@ class DeepTracker:
         n = len(q)
         logits = torch.empty((n, WINDOW, WINDOW), dtype=torch.float32, device=self.device)
         offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
-        for a in range(0, n, chunk):
-            m = min(chunk, n - a)
-            # padded (repeating the last point) to a multiple of 16, at most ``chunk``: few distinct shapes,
-            # so oneDNN reuses its compiled kernels instead of building new ones for every chunk size
-            size = min(chunk, -(-m // 16) * 16)
-            take = np.minimum(np.arange(a, a + size), a + m - 1)
-            out = logits[a:a + m]
-            out.view(m, -1).copy_(self._match(prev_map, next_map, qi[take], ci[take])[:m])  # to float32
-            cx, cy = ci[a:a + m, 0], ci[a:a + m, 1]
-            if ((cx < RADIUS) | (cx >= lw - RADIUS) | (cy < RADIUS) | (cy >= lh - RADIUS)).any():
-                xs = torch.from_numpy(cx).to(self.device)[:, None] + offsets
-                ys = torch.from_numpy(cy).to(self.device)[:, None] + offsets
-                inside = ((ys >= 0) & (ys < lh))[:, :, None] & ((xs >= 0) & (xs < lw))[:, None, :]
-                out.masked_fill_(~inside, float("-inf"))  # windows reaching off the map: -inf there
+        cx, cy = ci[:, 0], ci[:, 1]
+        off_map = (cx < RADIUS) | (cx >= lw - RADIUS) | (cy < RADIUS) | (cy >= lh - RADIUS)
+        # windows on the map and windows reaching off it in separate chunks: the first kind is gathered
+        # row by row (see _match), the second is masked
+        for group, masked in ((np.flatnonzero(~off_map), False), (np.flatnonzero(off_map), True)):
+            for a in range(0, len(group), chunk):
+                rows = group[a:a + chunk]
+                m = len(rows)
+                # padded (repeating the last point) to a multiple of 16, at most ``chunk``: few distinct
+                # shapes, so oneDNN reuses its compiled kernels instead of building new ones for every size
+                take = rows[np.minimum(np.arange(min(chunk, -(-m // 16) * 16)), m - 1)]
+                raw = self._match(prev_map, next_map, qi[take], ci[take])[:m].view(m, WINDOW, WINDOW)
+                if masked:
+                    raw = raw.float()
+                    xs = torch.from_numpy(cx[rows]).to(self.device)[:, None] + offsets
+                    ys = torch.from_numpy(cy[rows]).to(self.device)[:, None] + offsets
+                    inside = ((ys >= 0) & (ys < lh))[:, :, None] & ((xs >= 0) & (xs < lw))[:, None, :]
+                    raw.masked_fill_(~inside, float("-inf"))  # window positions off the map: -inf
+                if m == rows[-1] - rows[0] + 1:  # consecutive rows: copied (to float32) in place
+                    logits[rows[0]:rows[0] + m].copy_(raw)
+                else:
+                    logits.index_copy_(0, torch.from_numpy(rows).to(self.device), raw.float())
         peak, at = logits.flatten(1).max(1)
         offset, _ = subpixel_peak(logits, at)
         return c + offset.cpu().double().numpy(), logits, peak, at
