@@ -257,9 +257,11 @@ class DeepTracker:
         return pyr
 
     def clear_cache(self) -> None:
-        """Forget every cached pyramid and feature map (the next call computes them again)."""
+        """Forget every cached pyramid and feature map (the next call computes them again) and the
+        threads' scratch buffers."""
         with self._cache_lock:
             self._cache.clear()
+            self._scratch = threading.local()
 
     @torch.inference_mode()
     def features(self, pyr: _Pyramid, level: int) -> torch.Tensor:

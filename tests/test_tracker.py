@@ -38,6 +38,24 @@ def test_point_chunks_equal_one_batch(pair, points):
     np.testing.assert_allclose(out.score, ref.score, atol=1e-6)
 
 
+def test_window_buffer_is_per_thread_reused_and_cleared(pair, points):
+    import threading
+
+    tracker = DeepTracker(dense_pixels=0)  # every level gathered through the buffer
+    first = _track(tracker, pair, points)
+    buf = tracker._scratch.windows
+    again = _track(tracker, pair, points)
+    assert tracker._scratch.windows is buf  # reused, and reuse changes nothing
+    np.testing.assert_array_equal(again.points, first.points)
+    seen = []
+    thread = threading.Thread(target=lambda: (_track(tracker, pair, points), seen.append(tracker._scratch.windows)))
+    thread.start()
+    thread.join()
+    assert seen and seen[0] is not buf  # another thread, its own block
+    tracker.clear_cache()
+    assert getattr(tracker._scratch, "windows", None) is None
+
+
 @pytest.mark.parametrize("max_level", [1, 3])
 def test_blocks_on_crops_equal_whole_images(pair, points, max_level):
     """A budget far below this pair's features forces crops; every crop holds the search's reach."""
