@@ -16,7 +16,7 @@ __all__ = ["MODEL_CARDS", "WEIGHTS", "WeightsError", "load_pretrained", "weights
 # same values.
 WEIGHTS: dict[str, tuple[str, str]] = {
     "deeppt": ("deeppt.pt", "5f6e6b791d4097d81fd54291cb95089cf372d3fb8e31af6041d62e07593c9e91"),
-    "deeppt_fast": ("deeppt_fast.pt", "c294caf0d8643a7e2cf15b7bd3ef5bfc388d1d8c2d5e26e0913bb8a75bf52018"),
+    "deeppt_fast": ("deeppt_fast.pt", "8592b7bcd15dda3994e03047e89f898ce280a1b009dcaf053449306f7820b61c"),
 }
 MODEL_CARDS = {"deeppt": "MODEL_CARD.md", "deeppt_fast": "MODEL_CARD_deeppt_fast.md"}  # in cvdeeppt/weights/
 
