@@ -45,8 +45,7 @@ import cv2
 import numpy as np
 
 __all__ = ["DEFAULT_METHODS", "LK_PARAMS", "METHOD_NAMES", "PACKAGED_MODELS", "MethodUnavailable", "get_method",
-           "to_gray",
-           "track_klt", "track_klt_fb", "track_dis", "track_deep", "track_deep_fast"]
+           "to_gray", "track_klt", "track_klt_fb", "track_dis", "track_deep", "track_deep_fast"]
 
 #: KLT parameters. OpenCV's ``lk_track.py`` uses ``winSize=(15, 15), maxLevel=2``; the project's
 #: measured reference numbers (KLT 69.5 / 73.3 / 74.5 % at 1 / 2 / 3 px on the shared KITTI pair,

@@ -299,10 +299,11 @@ class DeepTracker:
 
     # -- tracking --------------------------------------------------------------------------------
     @torch.inference_mode()
-    def _match(self, prev_map, next_map, query, centre):
+    def _match(self, prev_map, next_map, query, centre, border: bool):
         """Logits ``(n, 37 * 37)`` (the maps' dtype) of integer query pixels against windows around
-        integer centres; window positions off the map hold the value at the nearest pixel on it
-        (:meth:`_search` masks them).
+        integer centres. ``border``: some window reaches off the map; its positions there hold the
+        value at the nearest pixel on it (:meth:`_search` masks them). Without it, every window must
+        lie on the map.
 
         Windows are not materialised as ``(n, C, 37, 37)``: small maps are correlated densely with
         every query, large ones gathered row-major from the channels-last map.
@@ -311,9 +312,7 @@ class DeepTracker:
         q = torch.from_numpy(query).to(self.device)
         ctr = torch.from_numpy(centre).to(self.device)
         vec = prev_map[q[:, 1], q[:, 0]]  # (n, C)
-        cx, cy = centre[:, 0], centre[:, 1]
         offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
-        border = bool(((cx < RADIUS) | (cx >= w - RADIUS) | (cy < RADIUS) | (cy >= h - RADIUS)).any())
         flat = next_map.view(h * w, c)
         dense = h * w <= self.options["dense_pixels"]
         if border:  # row-major pixel index of every window position, clamped to the map
@@ -369,7 +368,7 @@ class DeepTracker:
                 # padded (repeating the last point) to a multiple of 16, at most ``chunk``: few distinct
                 # shapes, so oneDNN reuses its compiled kernels instead of building new ones for every size
                 take = rows[np.minimum(np.arange(min(chunk, -(-m // 16) * 16)), m - 1)]
-                raw = self._match(prev_map, next_map, qi[take], ci[take])[:m].view(m, WINDOW, WINDOW)
+                raw = self._match(prev_map, next_map, qi[take], ci[take], masked)[:m].view(m, WINDOW, WINDOW)
                 if masked:
                     raw = raw.float()
                     xs = torch.from_numpy(cx[rows]).to(self.device)[:, None] + offsets
