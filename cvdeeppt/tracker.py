@@ -40,6 +40,9 @@ DEFAULTS = {
     "fallback_spread": 4.0,   # ... only where those neighbours agree: the median of their flows' distances
                               # (larger coordinate) from their median flow is at most this (px)
     "neighbour_pool": 4096,   # at most this many trusted points (evenly subsampled) serve as neighbours
+    "scales": (0.8, 1.25),    # points still under score_threshold are searched again with frame t resized by
+                              # each of these factors (a surface shrinking or growing between the frames);
+                              # the highest tracking score wins. (): off
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
@@ -107,6 +110,14 @@ def _check_options(options: dict) -> None:
         raise InputError(f"DeepTracker: unknown options {sorted(unknown)}; known: {sorted(DEFAULTS)}")
     for key, value in options.items():
         default = DEFAULTS[key]
+        if isinstance(default, tuple):  # scales
+            ok = isinstance(value, (tuple, list)) and all(
+                isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+                and 0.25 <= v <= 4 and v != 1 for v in value)
+            if not ok:
+                raise InputError(f"DeepTracker: option {key}: expected a tuple of factors in [0.25, 4] other "
+                                 f"than 1, got {_describe(value)}")
+            continue
         if isinstance(default, bool):
             ok = isinstance(value, (bool, np.bool_))
         elif isinstance(default, str):
@@ -186,7 +197,26 @@ class _Pyramid:
         self.levels = [gray]
         self.features: dict[int, torch.Tensor] = {}
         self.normalized: dict[float, np.ndarray] = {}
+        self.resized: dict[float, _Pyramid] = {}  # by factor (see rescaled)
+        self.factor = (1.0, 1.0)  # (x, y) size factor from the image this pyramid was resized from
         self.lock = threading.Lock()
+
+    def rescaled(self, factor: float) -> _Pyramid:
+        """The pyramid of level 0 resized by ``factor`` (made once per factor, kept with this one).
+
+        Its ``factor`` holds the exact (x, y) ratio of the sizes: a position ``p`` here is
+        ``(p + 0.5) * factor - 0.5`` there.
+        """
+        with self.lock:
+            pyr = self.resized.get(factor)
+            if pyr is None:
+                h, w = self.levels[0].shape
+                size = (max(1, round(w * factor)), max(1, round(h * factor)))
+                img = cv2.resize(self.levels[0], size, interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
+                pyr = _Pyramid(img)
+                pyr.factor = (size[0] / w, size[1] / h)
+                self.resized[factor] = pyr
+            return pyr
 
     def local_norm(self, sigma: float) -> np.ndarray:
         """Level 0 under :func:`_local_norm` (computed once per sigma)."""
@@ -286,6 +316,20 @@ class DeepTracker:
         for r in range(0, h, rows):
             strip = padded[r:r + rows + 2 * HALF_RF].to(self.device, torch.float32)
             out[r:r + rows] = self.tower(normalize(strip)[None, None])[0].permute(1, 2, 0)
+        return out
+
+    @torch.inference_mode()
+    def _patch_features(self, img: np.ndarray, q: np.ndarray) -> torch.Tensor:
+        """The feature vectors ``(n, C)`` of integer pixels ``q`` (n, 2) of ``img``: the tower on each
+        pixel's 19x19 patch of the reflect-padded image (what :meth:`_dense` gives there)."""
+        padded = cv2.copyMakeBorder(img, HALF_RF, HALF_RF, HALF_RF, HALF_RF, cv2.BORDER_REFLECT_101)
+        windows = np.lib.stride_tricks.sliding_window_view(padded, (RECEPTIVE_FIELD, RECEPTIVE_FIELD))
+        qi = q.astype(np.int64)
+        out = torch.empty((len(q), self.net.config["out_channels"]), device=self.device, dtype=self.dtype)
+        step = 1024  # patches per tower call (bounds the activations' memory)
+        for a in range(0, len(q), step):
+            patches = torch.from_numpy(windows[qi[a:a + step, 1], qi[a:a + step, 0]]).to(self.device, torch.float32)
+            out[a:a + step] = self.tower(normalize(patches)[:, None]).flatten(1)
         return out
 
     def max_level(self, shape: tuple[int, int], requested: int) -> int:
@@ -457,19 +501,38 @@ class DeepTracker:
             trusted = self._reliable(sc, on_border, eig, min_eig_threshold)
             est, sc, on_border = self._neighbour_search(prev_gray, next_gray, p, est, sc, on_border, trusted,
                                                         win_size, criteria)
+        factor = np.ones(len(p))
+        unscaled = est, sc
+        scales = self.options["scales"]
+        if scales:
+            est, sc, on_border, factor = self._scale_search(prev_gray, next_gray, p, initial, est, sc, on_border,
+                                                            eig, top, win_size, criteria, min_eig_threshold, scales)
         if self.options["refine"]:
-            est = self._refine(prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold)
+            for f in np.unique(factor):
+                sel = np.flatnonzero(factor == f)
+                est[sel] = self._refine(prev_gray, next_gray, p[sel], est[sel], win_size, criteria,
+                                        min_eig_threshold, scale=float(f))
         inside = (est[:, 0] >= 0) & (est[:, 0] <= w - 1) & (est[:, 1] >= 0) & (est[:, 1] <= h - 1)
         out[idx] = est.astype(np.float32)
         score[idx] = sc
         # as cv2: a patch without texture (minimum-eigenvalue measure under the threshold) is not found
         found[idx] = inside & self._reliable(sc, on_border, eig, min_eig_threshold)
         if fb and self.options["fb_check"] > 0 and found.any():
-            # forward-backward check: track the found points back from where they went, from scratch
+            # forward-backward check: track the found points back from where they went, from scratch (the
+            # backward pass searches resized features too, for its own low-score points)
             sel = np.flatnonzero(found)
             back = self._track(next_gray, prev_gray, out[sel], None, max_level, win_size, criteria,
                                min_eig_threshold, fb=False)
             found[sel] &= np.abs(back.points - pts[sel]).max(1) < self.options["fb_check"]
+        if fb:
+            # a resized match stands only where it is found (score, texture, bounds, backward check):
+            # elsewhere the point goes back to its own unscaled match (then to the fallback)
+            back_to = np.flatnonzero((factor != 1) & ~found[idx])
+            if len(back_to):
+                e1 = unscaled[0][back_to]
+                if self.options["refine"]:
+                    e1 = self._refine(prev_gray, next_gray, p[back_to], e1, win_size, criteria, min_eig_threshold)
+                out[idx[back_to]], score[idx[back_to]] = e1.astype(np.float32), unscaled[1][back_to]
         if fb and self.options["fallback"]:
             out[idx] = self._fallback(prev_gray, next_gray, p, out[idx], found[idx], score[idx], win_size,
                                       criteria, min_eig_threshold)
@@ -503,23 +566,58 @@ class DeepTracker:
         bounds and the backward check)."""
         return ~on_border & (sc >= self.options["score_threshold"]) & (eig >= min_eig_threshold)
 
-    def _neighbour_search(self, prev_gray, next_gray, p, est, sc, on_border, trusted, win_size, criteria):
+    def _neighbour_search(self, prev_gray, next_gray, p, est, sc, on_border, trusted, win_size, criteria,
+                          at=None, scale=1.0):
         """A second level-0 search where the neighbours' motion points 2 px or more elsewhere.
 
         Searches the estimate's window and the neighbours' window (the higher peak logit wins) and
         replaces a point's estimate, score and border flag only where the neighbours' window won.
+        ``at``: only for the points of these indices; ``scale``: the query features' factor (see
+        :meth:`_deep_chunk`).
         """
-        nbr = self._neighbour_flow(p, est - p, trusted)
-        sub = np.flatnonzero(np.abs(nbr - (est - p)).max(1) >= 2.0)
+        at = np.arange(len(p)) if at is None else np.asarray(at)
+        nbr = self._neighbour_flow(p, est - p, trusted, at=at)
+        differs = np.abs(nbr - (est[at] - p[at])).max(1) >= 2.0
+        sub, nbr = at[differs], nbr[differs]
         if len(sub) == 0:
             return est, sc, on_border
         e2, s2, b2 = self._deep_any(prev_gray, next_gray, p[sub], est[sub] - p[sub], 0, win_size, criteria,
-                                    extra=nbr[sub])
+                                    extra=nbr, scale=scale)
         won = np.abs(e2 - est[sub]).max(1) > 0.5
         sub = sub[won]
         est, sc, on_border = est.copy(), sc.copy(), on_border.copy()
         est[sub], sc[sub], on_border[sub] = e2[won], s2[won], b2[won]
         return est, sc, on_border
+
+    def _scale_search(self, prev_gray, next_gray, p, initial, est, sc, on_border, eig, top, win_size, criteria,
+                      min_eig_threshold, scales):
+        """Points under ``score_threshold`` searched again, coarse to fine and then around their trusted
+        neighbours' motion, with the query features of ``prev_gray`` resized by each factor of
+        ``scales``; a factor's result replaces the point's where its tracking score is higher.
+        Returns the estimates, scores, border flags and each point's winning factor (1: none)."""
+        factor = np.ones(len(p))
+        low = np.flatnonzero(sc < self.options["score_threshold"])
+        if len(low) == 0:
+            return est, sc, on_border, factor
+        trusted = self._reliable(sc, on_border, eig, min_eig_threshold)
+        est, sc, on_border = est.copy(), sc.copy(), on_border.copy()
+        for f in scales:
+            f = float(f)
+            e2, s2, b2 = self._deep_any(prev_gray, next_gray, p[low], initial[low], top, win_size, criteria,
+                                        keep_initial=False, scale=f)
+            if self.options["neighbours"] > 0:
+                # neighbours: the points trusted at scale 1 and those trusted at this factor
+                e_all, s_all, b_all = est.copy(), sc.copy(), on_border.copy()
+                e_all[low], s_all[low], b_all[low] = e2, s2, b2
+                pool = trusted.copy()
+                pool[low] = self._reliable(s2, b2, eig[low], min_eig_threshold)
+                e_all, s_all, b_all = self._neighbour_search(prev_gray, next_gray, p, e_all, s_all, b_all, pool,
+                                                             win_size, criteria, at=low, scale=f)
+                e2, s2, b2 = e_all[low], s_all[low], b_all[low]
+            won = s2 > sc[low]
+            sel = low[won]
+            est[sel], sc[sel], on_border[sel], factor[sel] = e2[won], s2[won], b2[won], f
+        return est, sc, on_border, factor
 
     def _neighbour_flow(self, p: np.ndarray, flow: np.ndarray, trusted: np.ndarray, with_spread: bool = False,
                         at: np.ndarray | None = None):
@@ -555,17 +653,20 @@ class DeepTracker:
                 spread[a:a + rows] = np.median(np.abs(near - out[a:a + rows, None]).max(2), axis=1)
         return (out, spread) if with_spread else out
 
-    def _deep_any(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None, keep_initial=True):
+    def _deep_any(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None, keep_initial=True,
+                  scale=1.0):
         """:meth:`_deep`, or :meth:`_deep_blocks` for pairs whose feature pyramids exceed the budget."""
         h, w = prev_gray.shape
         deep = self._deep_blocks if self._pair_bytes(h, w) > self.options["feature_budget_mb"] * 2**20 else self._deep
-        return deep(prev_gray, next_gray, p, initial, top, win_size, criteria, extra, keep_initial)
+        return deep(prev_gray, next_gray, p, initial, top, win_size, criteria, extra, keep_initial, scale)
 
-    def _deep(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None, keep_initial=True):
+    def _deep(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None, keep_initial=True,
+              scale=1.0, query=None):
         """Deep-PT on whole images: estimates ``(n, 2)``, scores ``(n,)``, peak on the window border ``(n,)``.
 
         ``extra`` ``(n, 2)``: another flow hypothesis searched at level 0. ``keep_initial`` False: no
         window around the initial guess below the top level, whatever the ``keep_initial`` option says.
+        ``scale``, ``query``: see :meth:`_deep_chunk`.
         """
         extras = [] if extra is None else [extra]
         if self.options["klt_hypothesis"]:
@@ -576,11 +677,11 @@ class DeepTracker:
         for a in range(0, len(p), step):
             b = slice(a, a + step)
             est[b], sc[b], border[b] = self._deep_chunk(prev_pyr, next_pyr, p[b], initial[b],
-                                                        [e[b] for e in extras], top, keep_initial)
+                                                        [e[b] for e in extras], top, keep_initial, scale, query)
         return est, sc, border
 
     def _deep_blocks(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None,
-                     keep_initial=True):
+                     keep_initial=True, scale=1.0):
         """:meth:`_deep` on crops around blocks of points, for pairs whose features would not fit.
 
         Both images are cut to the same rectangle: the block's points and their initial guesses plus
@@ -595,6 +696,8 @@ class DeepTracker:
         # at least ``reach`` wide, so a crop covers at most 9 blocks (a small budget is then exceeded)
         block = max(reach, side - 2 * reach)
         est, sc, border = np.empty_like(p), np.empty(len(p), np.float32), np.empty(len(p), bool)
+        # resized query vectors come from the whole image (they are patches, not maps): as without crops
+        query = None if scale == 1 else self.pyramid(prev_gray).rescaled(scale)
         cell = np.floor(p / block).astype(np.int64)
         _, inverse = np.unique(cell[:, 1] * (w // block + 1) + cell[:, 0], return_inverse=True)
         inverse = inverse.ravel()
@@ -608,7 +711,8 @@ class DeepTracker:
             off = np.array([x0, y0], np.float64)
             crop_top = self.max_level((y1 - y0, x1 - x0), top)
             e, s, b = self._deep(prev_gray[y0:y1, x0:x1], next_gray[y0:y1, x0:x1], p[sel] - off, initial[sel],
-                                 crop_top, win_size, criteria, None if extra is None else extra[sel], keep_initial)
+                                 crop_top, win_size, criteria, None if extra is None else extra[sel], keep_initial,
+                                 scale, None if query is None else (query, off))
             est[sel], sc[sel], border[sel] = e + off, s, b
         return est, sc, border
 
@@ -618,38 +722,52 @@ class DeepTracker:
         return levels + [0]
 
     @torch.inference_mode()
-    def _deep_chunk(self, prev_pyr, next_pyr, p, initial, extras, top, keep_initial=True):
+    def _deep_chunk(self, prev_pyr, next_pyr, p, initial, extras, top, keep_initial=True, scale=1.0, query=None):
         """Coarse-to-fine search of one chunk of points, and its tracking scores.
 
         ``extras``: further flow hypotheses ``(n, 2)`` searched at level 0. ``keep_initial`` False: no
-        window around ``initial`` below the top level (whatever the option says).
+        window around ``initial`` below the top level (whatever the option says). ``scale`` other than 1:
+        the query vectors come from the pyramid of ``prev`` resized by this factor (a surface that
+        shrinks or grows by about it between the frames looks the same in both); a point's offset from
+        its query pixel carries over to the match unchanged, as it does at scale 1. ``query``: ``(pyramid,
+        offset)``, the resized pyramid of a larger image of which ``prev`` is the crop at ``offset`` (x, y).
         """
         flow = initial.copy()
+        # (the resized query pyramid visits the same levels, however small they get: it only gives patches)
+        query_pyr, offset = (prev_pyr, 0.0) if scale == 1 else query or (prev_pyr.rescaled(scale), 0.0)
+        pf = p if scale == 1 else (p + offset + 0.5) * np.asarray(query_pyr.factor) - 0.5
         for level in self._levels(top):
             s = 2.0 ** level
-            prev_map, next_map = self.features(prev_pyr, level), self.features(next_pyr, level)
-            lh, lw, _ = prev_map.shape
-            pl = p / s
+            next_map = self.features(next_pyr, level)
+            lh, lw = query_pyr.level(level).shape
+            pl = pf / s
             q = np.stack([np.clip(np.rint(pl[:, 0]), 0, lw - 1), np.clip(np.rint(pl[:, 1]), 0, lh - 1)], 1)
+            if scale == 1:
+                prev_map, qm = self.features(prev_pyr, level), q
+                shift = q  # the search centres: the query pixel moved by the point's flow
+            else:  # the query vectors only, from the resized image's patches (no feature map is kept)
+                prev_map = self._patch_features(query_pyr.level(level), q)[:, None]
+                qm = np.stack([np.zeros(len(q)), np.arange(len(q))], 1)
+                shift = q + p / s - pl
             # hypotheses: the estimate handed down by the coarser level, and the initial guess (so a
             # wrong coarse match cannot pull a slow point away); the higher peak logit wins
             hyps = [flow] if level == top or not (keep_initial and self.options["keep_initial"]) else [flow, initial]
             if level == 0:
                 hyps += extras
-            new, logits, peak, at = self._search(prev_map, next_map, q, q + hyps[0] / s)
+            new, logits, peak, at = self._search(prev_map, next_map, qm, shift + hyps[0] / s)
             for hyp in hyps[1:]:
                 # only where this window differs from the first one's (same centre: same result)
-                sub = np.flatnonzero((np.rint(q + hyp / s) != np.rint(q + hyps[0] / s)).any(1))
+                sub = np.flatnonzero((np.rint(shift + hyp / s) != np.rint(shift + hyps[0] / s)).any(1))
                 if len(sub) == 0:
                     continue
-                new_h, logits_h, peak_h, at_h = self._search(prev_map, next_map, q[sub], q[sub] + hyp[sub] / s)
+                new_h, logits_h, peak_h, at_h = self._search(prev_map, next_map, qm[sub], shift[sub] + hyp[sub] / s)
                 better = (peak_h > peak[sub]).cpu().numpy()
                 win = torch.from_numpy(sub[better]).to(peak.device)
                 new[sub[better]] = new_h[better]
                 better_t = torch.from_numpy(better).to(peak.device)
                 logits[win], peak[win], at[win] = logits_h[better_t], peak_h[better_t], at_h[better_t]
             # flow of the point itself: the query pixel's motion applied to the sub-pixel position
-            flow = (new - q) * s
+            flow = (new - q) * s if scale == 1 else (new - shift) * s
         prob = torch.softmax(logits.flatten(1), 1).view_as(logits)
         # (the score head centres on the probabilities' argmax, as in training: where two logits round to
         # the same probability it can differ from ``at``)
@@ -681,13 +799,26 @@ class DeepTracker:
             flags=cv2.OPTFLOW_USE_INITIAL_FLOW | cv2.OPTFLOW_LK_GET_MIN_EIGENVALS)
         return np.nan_to_num(err.ravel().astype(np.float32), nan=0.0)
 
-    def _refine(self, prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold):
-        """Lucas-Kanade seeded by the deep estimate, kept only where it agrees with it."""
+    def _refine(self, prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold, scale=1.0):
+        """Lucas-Kanade seeded by the deep estimate, kept only where it agrees with it.
+
+        ``scale`` other than 1: from ``prev_gray`` resized by this factor (cut or padded to the size of
+        ``next_gray``), where the point sits at its position there.
+        """
         o = self.options
+        prev_pyr, next_pyr = self.pyramid(prev_gray), self.pyramid(next_gray)
+        if scale != 1:
+            prev_pyr = prev_pyr.rescaled(scale)
+            p = (p + 0.5) * np.asarray(prev_pyr.factor) - 0.5
         p32 = p.astype(np.float32).reshape(-1, 1, 2)
-        if o["refine_norm"] > 0:
-            prev_gray = self.pyramid(prev_gray).local_norm(o["refine_norm"])
-            next_gray = self.pyramid(next_gray).local_norm(o["refine_norm"])
+        sigma = o["refine_norm"]
+        prev_gray = prev_pyr.local_norm(sigma) if sigma > 0 else prev_pyr.levels[0]
+        next_gray = next_pyr.local_norm(sigma) if sigma > 0 else next_pyr.levels[0]
+        if prev_gray.shape != next_gray.shape:  # cv2 needs equal sizes: cut, or pad by replication
+            h, w = next_gray.shape
+            prev_gray = prev_gray[:h, :w]
+            prev_gray = cv2.copyMakeBorder(prev_gray, 0, h - prev_gray.shape[0], 0, w - prev_gray.shape[1],
+                                           cv2.BORDER_REPLICATE)
         lk, st, _ = _opencv.calcOpticalFlowPyrLK(
             prev_gray, next_gray, p32, est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size),
             maxLevel=o["refine_levels"], criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,

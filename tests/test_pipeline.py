@@ -9,6 +9,7 @@ import pytest
 import cvdeeppt
 from cvdeeppt import InputError, PointTracker, Tracks
 from cvdeeppt.api import get_tracker
+from cvdeeppt.model import RECEPTIVE_FIELD
 from tests.sequence import make_sequence
 
 # lk_track.py's parameters: the baseline is literally what OpenCV users run
@@ -163,7 +164,8 @@ def test_klt_method_stays_opencv_under_the_plugin(short, monkeypatch):
 @pytest.mark.parametrize("fb_check", [False, True])
 def test_tower_runs_once_per_new_frame(monkeypatch, fb_check):
     """Tracking t->t+1 then t+1->t+2 reuses frame t+1's features; detection and the backward check
-    reuse them too: one tower pass per pyramid level per frame, never more."""
+    reuse them too: one tower pass per pyramid level per frame, never more (besides the batches of
+    19x19 query patches of the scale search, which make no map)."""
     seq = make_sequence(5, 96, 128, seed=11 + fb_check, highlights=0)  # frames no other test has cached
     deep = get_tracker()
     calls = []
@@ -173,6 +175,7 @@ def test_tower_runs_once_per_new_frame(monkeypatch, fb_check):
     for frame in seq.frames:
         tracker.update(frame)
     levels = len(deep._levels(deep.max_level(seq.shape, 3)))  # the levels coarse-to-fine visits
+    calls = [c for c in calls if c[1:] != (1, RECEPTIVE_FIELD, RECEPTIVE_FIELD)]
     assert len(calls) <= len(seq) * levels, calls
     assert len(set(calls)) == levels  # every visited level's shape, each computed once per frame
 

@@ -157,10 +157,10 @@ def test_coarse_to_fine_visits_every_level_step_th_level_and_computes_only_those
 
 
 def test_backward_pass_searches_no_initial_window(pair, points, monkeypatch):
-    tracker = DeepTracker(neighbours=0, keep_initial=True)
+    tracker = DeepTracker(neighbours=0, keep_initial=True, scales=())
     seen = []
     chunk = tracker._deep_chunk
-    monkeypatch.setattr(tracker, "_deep_chunk", lambda *a: seen.append(a[-1]) or chunk(*a))
+    monkeypatch.setattr(tracker, "_deep_chunk", lambda *a: seen.append(a[6]) or chunk(*a))  # keep_initial
     tracker.track(pair[0], pair[1], points, max_level=1)
     assert seen == [True, False]  # forward with the initial-guess window, backward without
     # and without it, each visited level searches one window per point chunk
@@ -172,6 +172,63 @@ def test_backward_pass_searches_no_initial_window(pair, points, monkeypatch):
         calls.clear()
         chunk(prev_pyr, next_pyr, p, np.zeros_like(p), [], 3, keep)
         assert (len(calls) > len(tracker._levels(3))) == more, calls
+
+
+def _zoomed(factor, h=240, w=320):
+    """Frame t and frame t + 1 = frame t zoomed by ``factor`` about its centre (and shifted), with good
+    points and their exact positions in frame t + 1."""
+    img = textured_image(h, w, 1)
+    m = cv2.getRotationMatrix2D((w / 2, h / 2), 0.0, factor)
+    m[:, 2] += (2.7, -1.9)
+    nxt = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    pts = cv2.goodFeaturesToTrack(img, 400, 0.01, 6).reshape(-1, 2)
+    truth = pts @ m[:, :2].T + m[:, 2]
+    lo, hi = 20, np.array([w, h]) - 20
+    keep = ((truth >= lo) & (truth < hi)).all(1) & ((pts >= lo) & (pts < hi)).all(1)
+    return img, nxt, pts[keep].astype(np.float32), truth[keep]
+
+
+@pytest.mark.parametrize("model", ["deeppt", "deeppt_fast"])
+def test_scale_search_finds_points_on_a_zoomed_image(model):
+    """Frame t + 1 is frame t shrunk to 0.7: the plain search loses many points; searching the
+    low-score ones with frame t resized (``scales``) finds more of them, and leaves the others alone."""
+    img, nxt, pts, truth = _zoomed(0.7)
+    on, off = DeepTracker(model), DeepTracker(model, scales=())
+    r_on, r_off = on.track(img, nxt, pts, max_level=3), off.track(img, nxt, pts, max_level=3)
+    right_on = np.linalg.norm(r_on.points - truth, axis=1) <= 3
+    right_off = np.linalg.norm(r_off.points - truth, axis=1) <= 3
+    assert len(pts) > 100 and right_on.mean() >= right_off.mean() + 0.05, (right_on.mean(), right_off.mean())
+    # points whose own match scored at the threshold are not searched again: they stay where they went
+    kept = r_off.score >= off.options["score_threshold"]
+    assert kept.sum() > 20
+    np.testing.assert_array_equal(r_on.points[kept], r_off.points[kept])
+    # a match of resized features stands only where it is found: more points found, as often right
+    assert r_on.found.sum() > r_off.found.sum() and right_on[r_on.found].mean() >= right_off[r_off.found].mean()
+
+
+def test_scaled_queries_are_the_dense_features_of_the_resized_image():
+    tracker = DeepTracker()
+    img = textured_image(60, 90, 2)
+    pyr = tracker.pyramid(img).rescaled(0.8)
+    assert pyr.levels[0].shape == (48, 72) and pyr.factor == (0.8, 0.8)
+    assert tracker.pyramid(img).rescaled(0.8) is pyr  # made once, kept with its pyramid
+    q = np.array([[0, 0], [71, 47], [3, 40], [35, 20], [70, 1]], np.float64)  # corners: the reflect padding
+    dense = tracker.features(pyr, 0)[q[:, 1].astype(int), q[:, 0].astype(int)]
+    torch.testing.assert_close(tracker._patch_features(pyr.levels[0], q).float(), dense.float(), atol=2e-2,
+                               rtol=2e-2)
+
+
+def test_scaled_queries_on_crops_equal_whole_images():
+    img, nxt, pts, _ = _zoomed(0.72, 200, 420)
+    whole, blocks = DeepTracker(), DeepTracker(feature_budget_mb=1)
+    assert blocks._pair_bytes(200, 420) > 2**20  # the block path really runs
+    calls = []
+    patch = blocks._patch_features
+    blocks._patch_features = lambda *a: calls.append(1) or patch(*a)
+    ref, out = whole.track(img, nxt, pts, max_level=3), blocks.track(img, nxt, pts, max_level=3)
+    assert calls  # and the scale search with it
+    np.testing.assert_allclose(out.points, ref.points, atol=1e-3)
+    np.testing.assert_array_equal(out.found, ref.found)
 
 
 def test_feature_strips_equal_one_strip(pair):
@@ -237,6 +294,12 @@ def test_cuda_matches_cpu(pair, points, precision):
     ({"precision": "fp16"}, "option precision: expected 'auto', 'fp32' or 'bf16'"),
     ({"neighbours": -1}, "option neighbours: expected an int >= 0"),
     ({"neighbour_pool": 0}, "option neighbour_pool: expected an int >= 1"),
+    ({"scales": 0.8}, "option scales: expected a tuple of factors in"),
+    ({"scales": (0.8, 1.0)}, "option scales: expected a tuple of factors in"),
+    ({"scales": (0.1,)}, "option scales: expected a tuple of factors in"),
+    ({"scales": (float("nan"),)}, "option scales: expected a tuple of factors in"),
+    ({"scales": (True,)}, "option scales: expected a tuple of factors in"),
+    ({"scales": ("0.8",)}, "option scales: expected a tuple of factors in"),
 ])
 def test_constructor_checks(kwargs, match):
     with pytest.raises(InputError, match=match):
