@@ -10,7 +10,7 @@ frames, so a busy moment slows them all; the ratios are what to read. Both packa
    with the ratio to KLT-FB and points per second;
 2. where Deep-PT's cold call spends its time, per model and precision (the default ``auto``, and
    ``fp32`` for ``deeppt``), and where a video-mode call does, by section (tower, window searches,
-   Lucas-Kanade, neighbour lookups, the rest), per model;
+   Lucas-Kanade, neighbour lookups, the scale search's resized query patches, the rest), per model;
 3. detection on new 1242x375 frames (the median over the headline's frames): ``goodFeaturesToTrackDeep``
    (tower and detector head) per model against ``cv2.goodFeaturesToTrack``;
 4. video-mode cost against the number of points (100 to 10 000) and the image size
@@ -62,6 +62,7 @@ SECTIONS = {
     "window searches": ("_search",),
     "Lucas-Kanade": ("_refine", "_min_eig"),
     "neighbour lookups": ("_neighbour_flow",),
+    "resized query patches": ("_patch_features",),  # the scale search's query vectors (0 without low scores)
 }
 
 
