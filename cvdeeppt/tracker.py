@@ -43,6 +43,8 @@ DEFAULTS = {
     "scales": (0.8, 1.25),    # points still under score_threshold are searched again with frame t resized by
                               # each of these factors (a surface shrinking or growing between the frames);
                               # the highest tracking score wins. (): off
+    "scale_threshold": 0.9,   # ... and such a match stands only where the point is found and its score
+                              # reaches this (the best of several searches needs a higher bar)
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
@@ -525,9 +527,12 @@ class DeepTracker:
                                min_eig_threshold, fb=False)
             found[sel] &= np.abs(back.points - pts[sel]).max(1) < self.options["fb_check"]
         if fb:
-            # a resized match stands only where it is found (score, texture, bounds, backward check):
-            # elsewhere the point goes back to its own unscaled match (then to the fallback)
-            back_to = np.flatnonzero((factor != 1) & ~found[idx])
+            # a resized match stands only where it is found (score, texture, bounds, backward check) and
+            # scores scale_threshold (the best of several searches needs a higher bar): elsewhere the
+            # point goes back to its own unscaled match (then to the fallback). The backward pass takes
+            # its resized matches on score alone: it only checks.
+            back_to = np.flatnonzero((factor != 1) & (~found[idx] | (sc < self.options["scale_threshold"])))
+            found[idx[back_to]] = False
             if len(back_to):
                 e1 = unscaled[0][back_to]
                 if self.options["refine"]:
