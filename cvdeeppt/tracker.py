@@ -51,6 +51,8 @@ DEFAULTS = {
                               # weights of this sigma, px), so a change of gain or bias does not bias it
     "refine_max_shift": 24.0,  # the refinement is kept only where it moves the point at most this far (px)
     "refine_fb": 1.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
+    "refine_logit_drop": 6.0,  # and, where it moves the point over 1 px, only where the matcher's logit there
+                               # is at most this under its logit at the deep estimate (1e9: no such check)
     "dense_pixels": 1 << 15,  # levels up to this many pixels are correlated densely with all points
     "precision": "auto",      # "fp32", "bf16", or "auto": bf16 where the device computes it natively
     "point_chunk": 4096,      # points carried through the pyramid together (bounds memory)
@@ -805,7 +807,8 @@ class DeepTracker:
         return np.nan_to_num(err.ravel().astype(np.float32), nan=0.0)
 
     def _refine(self, prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold, scale=1.0):
-        """Lucas-Kanade seeded by the deep estimate, kept only where it agrees with it.
+        """Lucas-Kanade seeded by the deep estimate, kept only where it agrees with it (and with the
+        matcher, see ``refine_logit_drop``).
 
         ``scale`` other than 1: from ``prev_gray`` resized by this factor (cut or padded to the size of
         ``next_gray``), where the point sits at its position there.
@@ -817,15 +820,15 @@ class DeepTracker:
             p = (p + 0.5) * np.asarray(prev_pyr.factor) - 0.5
         p32 = p.astype(np.float32).reshape(-1, 1, 2)
         sigma = o["refine_norm"]
-        prev_gray = prev_pyr.local_norm(sigma) if sigma > 0 else prev_pyr.levels[0]
-        next_gray = next_pyr.local_norm(sigma) if sigma > 0 else next_pyr.levels[0]
-        if prev_gray.shape != next_gray.shape:  # cv2 needs equal sizes: cut, or pad by replication
-            h, w = next_gray.shape
-            prev_gray = prev_gray[:h, :w]
-            prev_gray = cv2.copyMakeBorder(prev_gray, 0, h - prev_gray.shape[0], 0, w - prev_gray.shape[1],
-                                           cv2.BORDER_REPLICATE)
+        prev_img = prev_pyr.local_norm(sigma) if sigma > 0 else prev_pyr.levels[0]
+        next_img = next_pyr.local_norm(sigma) if sigma > 0 else next_pyr.levels[0]
+        if prev_img.shape != next_img.shape:  # cv2 needs equal sizes: cut, or pad by replication
+            h, w = next_img.shape
+            prev_img = prev_img[:h, :w]
+            prev_img = cv2.copyMakeBorder(prev_img, 0, h - prev_img.shape[0], 0, w - prev_img.shape[1],
+                                          cv2.BORDER_REPLICATE)
         lk, st, _ = _opencv.calcOpticalFlowPyrLK(
-            prev_gray, next_gray, p32, est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size),
+            prev_img, next_img, p32, est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size),
             maxLevel=o["refine_levels"], criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
             minEigThreshold=min_eig_threshold)
         lk = lk.reshape(-1, 2).astype(np.float64)
@@ -833,13 +836,49 @@ class DeepTracker:
         keep &= np.linalg.norm(lk - est, axis=1) <= o["refine_max_shift"]
         if o["refine_fb"] > 0:
             back, st_b, _ = _opencv.calcOpticalFlowPyrLK(
-                next_gray, prev_gray, lk.astype(np.float32).reshape(-1, 1, 2), p32.copy(),
+                next_img, prev_img, lk.astype(np.float32).reshape(-1, 1, 2), p32.copy(),
                 winSize=tuple(win_size), maxLevel=o["refine_levels"], criteria=criteria,
                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW, minEigThreshold=min_eig_threshold)
             keep &= (st_b.ravel() > 0) & (np.abs(back.reshape(-1, 2) - p).max(1) < o["refine_fb"])
+        if scale == 1:
+            # and, where it moves the point more than 1 px, only where the matcher agrees: its logit there
+            # is at most refine_logit_drop under the one at the deep estimate (a zoom can pull the
+            # translation-only step onto a wrong minimum that it confirms both ways)
+            moved = np.flatnonzero(keep & (np.linalg.norm(lk - est, axis=1) > 1.0))
+            if len(moved):
+                at_lk = self._logit_at(prev_pyr, next_pyr, p[moved], lk[moved])
+                at_deep = self._logit_at(prev_pyr, next_pyr, p[moved], est[moved])
+                keep[moved] = at_lk >= at_deep - o["refine_logit_drop"]
         out = est.copy()
         out[keep] = lk[keep]
         return out
+
+    @torch.inference_mode()
+    def _logit_at(self, prev_pyr, next_pyr, p, pos) -> np.ndarray:
+        """The matcher's level-0 logit ``(n,)`` of each point's query pixel (the pixel nearest ``p``)
+        at ``pos`` plus the pixel's offset from ``p``: its vector against the next frame's vectors,
+        bilinear."""
+        h, w = prev_pyr.levels[0].shape
+        q = np.stack([np.clip(np.rint(p[:, 0]), 0, w - 1), np.clip(np.rint(p[:, 1]), 0, h - 1)], 1)
+        x = pos + (q - p)
+        x0 = np.floor(x)
+        f = x - x0
+        corners = ((0, 0), (1, 0), (0, 1), (1, 1))
+        pix = np.concatenate([np.stack([np.clip(x0[:, 0] + dx, 0, w - 1), np.clip(x0[:, 1] + dy, 0, h - 1)], 1)
+                              for dx, dy in corners])
+        vec = self._vectors(prev_pyr, q).float()
+        dots = (self._vectors(next_pyr, pix).float().view(4, len(p), -1) * vec).sum(2).cpu().numpy()
+        weights = np.stack([(f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1]) for dx, dy in corners])
+        return (weights * dots).sum(0)
+
+    def _vectors(self, pyr, pix: np.ndarray) -> torch.Tensor:
+        """Level-0 feature vectors ``(n, C)`` at integer pixels ``pix`` (n, 2): from the cached map, or
+        from their patches where it is not cached (pairs tracked on crops)."""
+        fmap = pyr.features.get(0)
+        if fmap is None:
+            return self._patch_features(pyr.levels[0], pix)
+        t = torch.from_numpy(pix.astype(np.int64)).to(self.device)
+        return fmap[t[:, 1], t[:, 0]]
 
     # -- detection -------------------------------------------------------------------------------
     @torch.inference_mode()
