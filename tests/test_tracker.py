@@ -206,6 +206,35 @@ def test_scale_search_finds_points_on_a_zoomed_image(model):
     assert r_on.found.sum() > r_off.found.sum() and right_on[r_on.found].mean() >= right_off[r_off.found].mean()
 
 
+@pytest.mark.parametrize("model", ["deeppt", "deeppt_fast"])
+def test_refinement_does_not_slide_zoomed_points_away(model):
+    """Under a zoom to 0.8 the matcher places the points, and the translation-only Lucas-Kanade step can
+    slide them a few px onto a minimum it confirms both ways; the matcher's logit there vetoes it."""
+    img, nxt, pts, truth = _zoomed(0.8)
+    checked = DeepTracker(model).track(img, nxt, pts, max_level=3)
+    free = DeepTracker(model, refine_logit_drop=1e9).track(img, nxt, pts, max_level=3)
+    right_checked = np.linalg.norm(checked.points - truth, axis=1) <= 3
+    right_free = np.linalg.norm(free.points - truth, axis=1) <= 3
+    assert right_checked.mean() >= right_free.mean() + 0.05, (right_checked.mean(), right_free.mean())
+    assert right_checked[checked.found].mean() >= 0.95
+
+
+def test_logit_at_is_the_matchers_correlation_bilinear():
+    tracker = DeepTracker()
+    img = textured_image(60, 90, 3)
+    nxt = np.roll(img, 2, axis=1)
+    prev_pyr, next_pyr = tracker.pyramid(img), tracker.pyramid(nxt)
+    a, b = tracker.features(prev_pyr, 0).float(), tracker.features(next_pyr, 0).float()
+    p = np.array([[20.0, 30.0], [40.3, 10.0]])  # the second one's query pixel is (40, 10)
+    pos = np.array([[22.0, 31.0], [45.8, 12.0]])  # at (22, 31); half-way between (45, 12) and (46, 12)
+    got = tracker._logit_at(prev_pyr, next_pyr, p, pos)
+    want = [float(a[30, 20] @ b[31, 22]), float(a[10, 40] @ (b[12, 45] + b[12, 46])) / 2]
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    # without a cached map (pairs tracked on crops) the vectors come from their patches
+    bare_prev, bare_next = type(prev_pyr)(img), type(next_pyr)(nxt)
+    np.testing.assert_allclose(tracker._logit_at(bare_prev, bare_next, p, pos), got, rtol=0.05, atol=0.5)
+
+
 def test_scaled_queries_are_the_dense_features_of_the_resized_image():
     tracker = DeepTracker()
     img = textured_image(60, 90, 2)
