@@ -95,6 +95,16 @@ def _local_norm(gray: np.ndarray, sigma: float) -> np.ndarray:
     return np.clip(128 + 40 * z, 0, 255).astype(np.uint8)
 
 
+def _unscaled(scale) -> bool:
+    """True for the plain search (scale 1); a scale search passes a factor per point (an array)."""
+    return not isinstance(scale, np.ndarray)
+
+
+def _rows(scale, rows):
+    """Per-point factors ``scale`` restricted to ``rows`` (a slice or indices); 1 stays 1."""
+    return scale if _unscaled(scale) else scale[rows]
+
+
 def _check_gray(name: str, img) -> None:
     from .api import InputError, _describe
 
@@ -323,17 +333,23 @@ class DeepTracker:
         return out
 
     @torch.inference_mode()
-    def _patch_features(self, img: np.ndarray, q: np.ndarray) -> torch.Tensor:
+    def _patch_features(self, img: np.ndarray, q: np.ndarray, *more) -> torch.Tensor:
         """The feature vectors ``(n, C)`` of integer pixels ``q`` (n, 2) of ``img``: the tower on each
-        pixel's 19x19 patch of the reflect-padded image (what :meth:`_dense` gives there)."""
-        padded = cv2.copyMakeBorder(img, HALF_RF, HALF_RF, HALF_RF, HALF_RF, cv2.BORDER_REFLECT_101)
-        windows = np.lib.stride_tricks.sliding_window_view(padded, (RECEPTIVE_FIELD, RECEPTIVE_FIELD))
-        qi = q.astype(np.int64)
-        out = torch.empty((len(q), self.net.config["out_channels"]), device=self.device, dtype=self.dtype)
+        pixel's 19x19 patch of the reflect-padded image (what :meth:`_dense` gives there). ``more``:
+        further ``img, q`` pairs, whose vectors follow (one batch: a tower call costs the same for a
+        few patches as for a thousand)."""
+        patches = []
+        for im, pix in zip((img,) + more[::2], (q,) + more[1::2]):
+            padded = cv2.copyMakeBorder(im, HALF_RF, HALF_RF, HALF_RF, HALF_RF, cv2.BORDER_REFLECT_101)
+            windows = np.lib.stride_tricks.sliding_window_view(padded, (RECEPTIVE_FIELD, RECEPTIVE_FIELD))
+            qi = pix.astype(np.int64)
+            patches.append(windows[qi[:, 1], qi[:, 0]])
+        patches = np.concatenate(patches)
+        out = torch.empty((len(patches), self.net.config["out_channels"]), device=self.device, dtype=self.dtype)
         step = 1024  # patches per tower call (bounds the activations' memory)
-        for a in range(0, len(q), step):
-            patches = torch.from_numpy(windows[qi[a:a + step, 1], qi[a:a + step, 0]]).to(self.device, torch.float32)
-            out[a:a + step] = self.tower(normalize(patches)[:, None]).flatten(1)
+        for a in range(0, len(patches), step):
+            batch = torch.from_numpy(patches[a:a + step]).to(self.device, torch.float32)
+            out[a:a + step] = self.tower(normalize(batch)[:, None]).flatten(1)
         return out
 
     def max_level(self, shape: tuple[int, int], requested: int) -> int:
@@ -507,10 +523,9 @@ class DeepTracker:
                                                         win_size, criteria)
         factor = np.ones(len(p))
         unscaled = est, sc
-        scales = self.options["scales"]
-        if scales:
-            est, sc, on_border, factor = self._scale_search(prev_gray, next_gray, p, initial, est, sc, on_border,
-                                                            eig, top, win_size, criteria, min_eig_threshold, scales)
+        if self.options["scales"]:
+            est, sc, on_border, factor = self._scale_search(prev_gray, next_gray, p, est, sc, on_border, eig, top,
+                                                            win_size, criteria, min_eig_threshold)
         if self.options["refine"]:
             for f in np.unique(factor):
                 sel = np.flatnonzero(factor == f)
@@ -573,57 +588,67 @@ class DeepTracker:
         bounds and the backward check)."""
         return ~on_border & (sc >= self.options["score_threshold"]) & (eig >= min_eig_threshold)
 
-    def _neighbour_search(self, prev_gray, next_gray, p, est, sc, on_border, trusted, win_size, criteria,
-                          at=None, scale=1.0):
+    def _neighbour_search(self, prev_gray, next_gray, p, est, sc, on_border, trusted, win_size, criteria):
         """A second level-0 search where the neighbours' motion points 2 px or more elsewhere.
 
         Searches the estimate's window and the neighbours' window (the higher peak logit wins) and
         replaces a point's estimate, score and border flag only where the neighbours' window won.
-        ``at``: only for the points of these indices; ``scale``: the query features' factor (see
-        :meth:`_deep_chunk`).
         """
-        at = np.arange(len(p)) if at is None else np.asarray(at)
-        nbr = self._neighbour_flow(p, est - p, trusted, at=at)
-        differs = np.abs(nbr - (est[at] - p[at])).max(1) >= 2.0
-        sub, nbr = at[differs], nbr[differs]
+        nbr = self._neighbour_flow(p, est - p, trusted)
+        sub = np.flatnonzero(np.abs(nbr - (est - p)).max(1) >= 2.0)
         if len(sub) == 0:
             return est, sc, on_border
         e2, s2, b2 = self._deep_any(prev_gray, next_gray, p[sub], est[sub] - p[sub], 0, win_size, criteria,
-                                    extra=nbr, scale=scale)
+                                    extra=nbr[sub])
         won = np.abs(e2 - est[sub]).max(1) > 0.5
         sub = sub[won]
         est, sc, on_border = est.copy(), sc.copy(), on_border.copy()
         est[sub], sc[sub], on_border[sub] = e2[won], s2[won], b2[won]
         return est, sc, on_border
 
-    def _scale_search(self, prev_gray, next_gray, p, initial, est, sc, on_border, eig, top, win_size, criteria,
-                      min_eig_threshold, scales):
-        """Points under ``score_threshold`` searched again, coarse to fine and then around their trusted
-        neighbours' motion, with the query features of ``prev_gray`` resized by each factor of
-        ``scales``; a factor's result replaces the point's where its tracking score is higher.
-        Returns the estimates, scores, border flags and each point's winning factor (1: none)."""
+    def _scale_search(self, prev_gray, next_gray, p, est, sc, on_border, eig, top, win_size, criteria,
+                      min_eig_threshold):
+        """Points under ``score_threshold`` searched again, on the plain search's last two levels from
+        their own estimate and then around their trusted neighbours' motion, with the query features of
+        ``prev_gray`` resized by each factor of ``scales`` (all factors in the same batched searches);
+        the best factor's result replaces the point's where its tracking score is higher. Returns the
+        estimates, scores, border flags and each point's winning factor (1: none)."""
         factor = np.ones(len(p))
         low = np.flatnonzero(sc < self.options["score_threshold"])
         if len(low) == 0:
             return est, sc, on_border, factor
-        trusted = self._reliable(sc, on_border, eig, min_eig_threshold)
+        fs = [float(f) for f in self.options["scales"]]
+        m = len(low)
+        rows, rf = np.tile(low, len(fs)), np.repeat(fs, m)  # row i * m + j: point low[j] at factor fs[i]
+        # from the point's own estimate, on the last two levels the plain search visited (1 and 0 for
+        # maxLevel 3: a window of +-36 px around it): its coarser levels placed it about as well as
+        # resized ones do (measured on the shared pairs), for less
+        start = self._levels(top)[-2] if top > 0 else 0
+        e2, s2, b2 = self._deep_any(prev_gray, next_gray, p[rows], est[rows] - p[rows], start, win_size, criteria,
+                                    keep_initial=False, scale=rf)
+        if self.options["neighbours"] > 0:
+            # per factor, the neighbours are the points trusted at scale 1 and those trusted at that factor
+            trusted = self._reliable(sc, on_border, eig, min_eig_threshold)
+            rel = self._reliable(s2, b2, eig[rows], min_eig_threshold)
+            subs, nbrs = [], []
+            for i in range(len(fs)):
+                flow, pool = est - p, trusted.copy()
+                flow[low], pool[low] = e2[i * m:(i + 1) * m] - p[low], rel[i * m:(i + 1) * m]
+                nbr = self._neighbour_flow(p, flow, pool, at=low)
+                differs = np.flatnonzero(np.abs(nbr - flow[low]).max(1) >= 2.0)
+                subs.append(i * m + differs)
+                nbrs.append(nbr[differs])
+            sub = np.concatenate(subs)
+            if len(sub):
+                e3, s3, b3 = self._deep_any(prev_gray, next_gray, p[rows[sub]], e2[sub] - p[rows[sub]], 0, win_size,
+                                            criteria, extra=np.concatenate(nbrs), scale=rf[sub])
+                won = np.abs(e3 - e2[sub]).max(1) > 0.5  # the neighbours' window won
+                e2[sub[won]], s2[sub[won]], b2[sub[won]] = e3[won], s3[won], b3[won]
+        pick = s2.reshape(len(fs), m).argmax(0) * m + np.arange(m)  # each point's best factor
+        won = s2[pick] > sc[low]
+        sel, pick = low[won], pick[won]
         est, sc, on_border = est.copy(), sc.copy(), on_border.copy()
-        for f in scales:
-            f = float(f)
-            e2, s2, b2 = self._deep_any(prev_gray, next_gray, p[low], initial[low], top, win_size, criteria,
-                                        keep_initial=False, scale=f)
-            if self.options["neighbours"] > 0:
-                # neighbours: the points trusted at scale 1 and those trusted at this factor
-                e_all, s_all, b_all = est.copy(), sc.copy(), on_border.copy()
-                e_all[low], s_all[low], b_all[low] = e2, s2, b2
-                pool = trusted.copy()
-                pool[low] = self._reliable(s2, b2, eig[low], min_eig_threshold)
-                e_all, s_all, b_all = self._neighbour_search(prev_gray, next_gray, p, e_all, s_all, b_all, pool,
-                                                             win_size, criteria, at=low, scale=f)
-                e2, s2, b2 = e_all[low], s_all[low], b_all[low]
-            won = s2 > sc[low]
-            sel = low[won]
-            est[sel], sc[sel], on_border[sel], factor[sel] = e2[won], s2[won], b2[won], f
+        est[sel], sc[sel], on_border[sel], factor[sel] = e2[pick], s2[pick], b2[pick], rf[pick]
         return est, sc, on_border, factor
 
     def _neighbour_flow(self, p: np.ndarray, flow: np.ndarray, trusted: np.ndarray, with_spread: bool = False,
@@ -683,8 +708,8 @@ class DeepTracker:
         step = self.options["point_chunk"]
         for a in range(0, len(p), step):
             b = slice(a, a + step)
-            est[b], sc[b], border[b] = self._deep_chunk(prev_pyr, next_pyr, p[b], initial[b],
-                                                        [e[b] for e in extras], top, keep_initial, scale, query)
+            est[b], sc[b], border[b] = self._deep_chunk(prev_pyr, next_pyr, p[b], initial[b], [e[b] for e in extras],
+                                                        top, keep_initial, _rows(scale, b), query)
         return est, sc, border
 
     def _deep_blocks(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None,
@@ -704,7 +729,7 @@ class DeepTracker:
         block = max(reach, side - 2 * reach)
         est, sc, border = np.empty_like(p), np.empty(len(p), np.float32), np.empty(len(p), bool)
         # resized query vectors come from the whole image (they are patches, not maps): as without crops
-        query = None if scale == 1 else self.pyramid(prev_gray).rescaled(scale)
+        query = None if _unscaled(scale) else {f: self.pyramid(prev_gray).rescaled(f) for f in np.unique(scale)}
         cell = np.floor(p / block).astype(np.int64)
         _, inverse = np.unique(cell[:, 1] * (w // block + 1) + cell[:, 0], return_inverse=True)
         inverse = inverse.ravel()
@@ -719,7 +744,7 @@ class DeepTracker:
             crop_top = self.max_level((y1 - y0, x1 - x0), top)
             e, s, b = self._deep(prev_gray[y0:y1, x0:x1], next_gray[y0:y1, x0:x1], p[sel] - off, initial[sel],
                                  crop_top, win_size, criteria, None if extra is None else extra[sel], keep_initial,
-                                 scale, None if query is None else (query, off))
+                                 _rows(scale, sel), None if query is None else (query, off))
             est[sel], sc[sel], border[sel] = e + off, s, b
         return est, sc, border
 
@@ -733,27 +758,40 @@ class DeepTracker:
         """Coarse-to-fine search of one chunk of points, and its tracking scores.
 
         ``extras``: further flow hypotheses ``(n, 2)`` searched at level 0. ``keep_initial`` False: no
-        window around ``initial`` below the top level (whatever the option says). ``scale`` other than 1:
-        the query vectors come from the pyramid of ``prev`` resized by this factor (a surface that
-        shrinks or grows by about it between the frames looks the same in both); a point's offset from
-        its query pixel carries over to the match unchanged, as it does at scale 1. ``query``: ``(pyramid,
-        offset)``, the resized pyramid of a larger image of which ``prev`` is the crop at ``offset`` (x, y).
+        window around ``initial`` below the top level (whatever the option says). ``scale``: 1, or a factor
+        per point ``(n,)``: the point's query vectors come from the pyramid of ``prev`` resized by it (a
+        surface that shrinks or grows by about it between the frames looks the same in both); a point's
+        offset from its query pixel carries over to the match unchanged, as it does at scale 1.
+        ``query``: ``({factor: pyramid}, offset)``, the resized pyramids of a larger image of which
+        ``prev`` is the crop at ``offset`` (x, y).
         """
         flow = initial.copy()
-        # (the resized query pyramid visits the same levels, however small they get: it only gives patches)
-        query_pyr, offset = (prev_pyr, 0.0) if scale == 1 else query or (prev_pyr.rescaled(scale), 0.0)
-        pf = p if scale == 1 else (p + offset + 0.5) * np.asarray(query_pyr.factor) - 0.5
+        resized = not _unscaled(scale)
+        if resized:  # (the resized pyramids visit the same levels, however small they get: they give patches)
+            groups = {f: np.flatnonzero(scale == f) for f in np.unique(scale)}
+            pyrs, offset = query or ({f: prev_pyr.rescaled(f) for f in groups}, 0.0)
+            pf = np.empty_like(p)
+            for f, rows in groups.items():
+                pf[rows] = (p[rows] + offset + 0.5) * np.asarray(pyrs[f].factor) - 0.5
         for level in self._levels(top):
             s = 2.0 ** level
             next_map = self.features(next_pyr, level)
-            lh, lw = query_pyr.level(level).shape
-            pl = pf / s
-            q = np.stack([np.clip(np.rint(pl[:, 0]), 0, lw - 1), np.clip(np.rint(pl[:, 1]), 0, lh - 1)], 1)
-            if scale == 1:
-                prev_map, qm = self.features(prev_pyr, level), q
-                shift = q  # the search centres: the query pixel moved by the point's flow
-            else:  # the query vectors only, from the resized image's patches (no feature map is kept)
-                prev_map = self._patch_features(query_pyr.level(level), q)[:, None]
+            if not resized:
+                prev_map = self.features(prev_pyr, level)
+                lh, lw, _ = prev_map.shape
+                pl = p / s
+                q = np.stack([np.clip(np.rint(pl[:, 0]), 0, lw - 1), np.clip(np.rint(pl[:, 1]), 0, lh - 1)], 1)
+                qm = shift = q  # the search centres: the query pixel moved by the point's flow
+            else:  # the query vectors only, from the resized images' patches (no feature map is kept)
+                pl, q, pairs = pf / s, np.empty_like(pf), []
+                for f, rows in groups.items():
+                    img = pyrs[f].level(level)
+                    q[rows] = np.stack([np.clip(np.rint(pl[rows, 0]), 0, img.shape[1] - 1),
+                                        np.clip(np.rint(pl[rows, 1]), 0, img.shape[0] - 1)], 1)
+                    pairs += [img, q[rows]]
+                order = torch.from_numpy(np.concatenate(list(groups.values()))).to(self.device)
+                prev_map = torch.empty((len(p), 1, next_map.shape[2]), device=self.device, dtype=next_map.dtype)
+                prev_map[order, 0] = self._patch_features(*pairs)  # all factors in one batch
                 qm = np.stack([np.zeros(len(q)), np.arange(len(q))], 1)
                 shift = q + p / s - pl
             # hypotheses: the estimate handed down by the coarser level, and the initial guess (so a
@@ -774,7 +812,7 @@ class DeepTracker:
                 better_t = torch.from_numpy(better).to(peak.device)
                 logits[win], peak[win], at[win] = logits_h[better_t], peak_h[better_t], at_h[better_t]
             # flow of the point itself: the query pixel's motion applied to the sub-pixel position
-            flow = (new - q) * s if scale == 1 else (new - shift) * s
+            flow = (new - shift) * s if resized else (new - q) * s
         prob = torch.softmax(logits.flatten(1), 1).view_as(logits)
         # (the score head centres on the probabilities' argmax, as in training: where two logits round to
         # the same probability it can differ from ``at``)
