@@ -43,8 +43,8 @@ def _acc(results, name):
 @_xfail({
     ("deep", "sintel_clean"): "measured deep 76.1/80.6 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
     ("deep", "sintel_final"): "measured deep 75.4/86.9 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep_fast", "sintel_clean"): "measured deep_fast 74.1/77.6 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep_fast", "sintel_final"): "measured deep_fast 74.9/86.3 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_fast", "sintel_clean"): "measured deep_fast 74.1/77.5 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_fast", "sintel_final"): "measured deep_fast 75.0/86.3 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, method, name):
     a = _acc(results, name)
@@ -52,7 +52,7 @@ def test_beats_forward_backward_klt_by_10_points(results, method, name):
 
 
 @_xfail({
-    ("deep_fast", "sintel_clean"): "measured deep_fast 74.1/76.6/77.6 % vs DIS 71.8/76.6/78.9 % at 1/2/3 px",
+    ("deep_fast", "sintel_clean"): "measured deep_fast 74.1/76.5/77.5 % vs DIS 71.8/76.6/78.9 % at 1/2/3 px",
 })
 def test_beats_dis(results, method, name):
     a = _acc(results, name)
