@@ -53,16 +53,18 @@ MEMORY_RUNS = (("deeppt", "auto"), ("deeppt", "fp32"), ("deeppt_fast", "auto")) 
 TARGETS = {"video": 3.0, "cold": 6.0}  # issue 5: at most this many times KLT-FB
 METHODS = ("deep", "deep_fast", "klt_fb", "dis")
 DEEP_MODELS = {"deep": "deeppt", **PACKAGED_MODELS}  # method -> packaged model
-#: sections of a video-mode call -> the DeepTracker methods timed for them (none calls another): the
-#: tower of the new image; every window search (the neighbour search's too); OpenCV's Lucas-Kanade
-#: calls of the refinement and the texture measure, with the refinement's local normalisation; the
-#: nearest-neighbour lookups (neighbour search, fallback)
+#: sections of a video-mode call -> the DeepTracker methods timed for them (on whole images none calls
+#: another; on pairs tracked in blocks the refinement's logit check takes patches, counted twice): the
+#: tower of the new image; every window search (the neighbour and scale searches' too); OpenCV's
+#: Lucas-Kanade calls of the refinement and the texture measure, with the refinement's local
+#: normalisation and logit check; the nearest-neighbour lookups (neighbour search, fallback); the
+#: scale search's query vectors (resized patches)
 SECTIONS = {
     "tower": ("features",),
     "window searches": ("_search",),
     "Lucas-Kanade": ("_refine", "_min_eig"),
     "neighbour lookups": ("_neighbour_flow",),
-    "resized query patches": ("_patch_features",),  # the scale search's query vectors (0 without low scores)
+    "resized query patches": ("_patch_features",),
 }
 
 

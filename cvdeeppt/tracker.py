@@ -52,7 +52,8 @@ DEFAULTS = {
     "refine_max_shift": 24.0,  # the refinement is kept only where it moves the point at most this far (px)
     "refine_fb": 1.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
     "refine_logit_drop": 6.0,  # and, where it moves the point over 1 px, only where the matcher's logit there
-                               # is at most this under its logit at the deep estimate (1e9: no such check)
+                               # is at most this under its logit at the deep estimate (1e9: no such check;
+                               # not applied to the scale search's matches, refined on the resized frame)
     "dense_pixels": 1 << 15,  # levels up to this many pixels are correlated densely with all points
     "precision": "auto",      # "fp32", "bf16", or "auto": bf16 where the device computes it natively
     "point_chunk": 4096,      # points carried through the pyramid together (bounds memory)
@@ -116,7 +117,8 @@ _ZERO_OK = ("dense_pixels", "neighbours")  # int options for which 0 is allowed
 
 
 def _check_options(options: dict) -> None:
-    """Names from :data:`DEFAULTS`; values of the default's kind (numbers finite and >= 0, counts >= 1)."""
+    """Names from :data:`DEFAULTS`; values of the default's kind (numbers finite and >= 0, counts >= 1,
+    ``scales`` a tuple or list of factors in [0.25, 4] other than 1)."""
     from .api import InputError, _describe
 
     unknown = set(options) - set(DEFAULTS)
@@ -213,13 +215,13 @@ class _Pyramid:
         self.normalized: dict[float, np.ndarray] = {}
         self.resized: dict[float, _Pyramid] = {}  # by factor (see rescaled)
         self.factor = (1.0, 1.0)  # (x, y) size factor from the image this pyramid was resized from
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()  # re-entrant: features() builds levels while holding it
 
     def rescaled(self, factor: float) -> _Pyramid:
         """The pyramid of level 0 resized by ``factor`` (made once per factor, kept with this one).
 
-        Its ``factor`` holds the exact (x, y) ratio of the sizes: a position ``p`` here is
-        ``(p + 0.5) * factor - 0.5`` there.
+        Its ``factor`` holds the exact (x, y) ratio of the sizes: a position ``p`` in this pyramid is
+        ``(p + 0.5) * factor - 0.5`` in the resized one.
         """
         with self.lock:
             pyr = self.resized.get(factor)
@@ -240,9 +242,10 @@ class _Pyramid:
             return self.normalized[sigma]
 
     def level(self, i: int) -> np.ndarray:
-        while len(self.levels) <= i:
-            self.levels.append(cv2.pyrDown(self.levels[-1]))
-        return self.levels[i]
+        with self.lock:  # threads share cached pyramids: each level is built once
+            while len(self.levels) <= i:
+                self.levels.append(cv2.pyrDown(self.levels[-1]))
+            return self.levels[i]
 
 
 class DeepTracker:
@@ -264,6 +267,7 @@ class DeepTracker:
         _check_model_device(model, device)
         _check_options(options)
         self.options = {**DEFAULTS, **options}
+        self.options["scales"] = tuple(float(f) for f in self.options["scales"])  # the caller's list stays theirs
         self.device = _resolve_device(device)
         net = load_pretrained(model) if isinstance(model, str) else model
         net = net.eval()
@@ -461,7 +465,9 @@ class DeepTracker:
         minimum-eigenvalue measure, returned in ``min_eig``, at least ``min_eig_threshold``) and
         (``fb_check``) tracking back from the result returns within ``fb_check`` px of the point.
         ``win_size``, ``criteria`` and ``min_eig_threshold`` also drive the final Lucas-Kanade
-        refinement (seeded by the deep estimate, see :data:`DEFAULTS`). With ``fallback`` (and
+        refinement (seeded by the deep estimate, see :data:`DEFAULTS`). With ``scales``, points under
+        ``score_threshold`` are searched again with frame t resized; such a match stands only where the
+        point is then found and its score reaches ``scale_threshold``. With ``fallback`` (and
         ``neighbours`` > 0), points whose score is under ``score_threshold`` get the median motion of
         their ``neighbours`` nearest found points where those agree within ``fallback_spread``
         (refined by Lucas-Kanade where it agrees) and keep ``found`` False. ``min_eigenvalues`` is
@@ -845,8 +851,8 @@ class DeepTracker:
         return np.nan_to_num(err.ravel().astype(np.float32), nan=0.0)
 
     def _refine(self, prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold, scale=1.0):
-        """Lucas-Kanade seeded by the deep estimate, kept only where it agrees with it (and with the
-        matcher, see ``refine_logit_drop``).
+        """Lucas-Kanade seeded by the deep estimate, kept only where it agrees with it (and, at scale 1,
+        with the matcher, see ``refine_logit_drop``).
 
         ``scale`` other than 1: from ``prev_gray`` resized by this factor (cut or padded to the size of
         ``next_gray``), where the point sits at its position there.

@@ -194,6 +194,9 @@ def test_deep_ablations_differ_from_deep_only_where_they_should():
     for name in ("deep_raw", "deep_init", "deep_own", "deep_noscale"):
         p, s, dt = get_method(name)(img, nxt, pts)
         assert p.shape == ref.shape and p.dtype == np.float32 and s.dtype == bool and dt > 0
+    from compare.methods import _ABLATION_TRACKERS
+
+    assert _ABLATION_TRACKERS["deep_noscale"].options["scales"] == ()  # the one part changed
     own, st_own, _ = get_method("deep_own")(img, nxt, pts)
     np.testing.assert_array_equal(st_own, st)
     np.testing.assert_array_equal(own[st], ref[st])

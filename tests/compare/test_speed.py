@@ -32,10 +32,9 @@ def test_quick_run_prints_and_writes_every_table(tmp_path, capsys):
     result = json.loads((tmp_path / "speed.json").read_text())
     assert set(result["sections"]) == {"deeppt", "deeppt_fast"}
     assert set(result["detection"]) == {"cv2", "deeppt", "deeppt_fast"} and min(result["detection"].values()) > 0
-    for row in result["sections"].values():  # every timed section ran (the scale search's where it had
-        # low-score points), and no two overlap
+    for row in result["sections"].values():  # every timed section ran (the scale search's only where a
+        # point scored low), and no two overlap
         assert all(row[name] > 0 for name in speed.SECTIONS if name != "resized query patches")
-        assert row["resized query patches"] >= 0
         assert 0 <= row["the rest"] < row["total"]
     for mode in ("video", "cold"):
         assert set(result["headline"][mode]) == {"deep", "deep_fast", "klt_fb", "dis"}
