@@ -45,6 +45,12 @@ DEFAULTS = {
                               # the highest tracking score wins. (): off
     "scale_threshold": 0.9,   # ... and such a match stands only where the point is found and its score
                               # reaches this (the best of several searches needs a higher bar)
+    "scale_votes": 32,        # ... except where a region votes for a factor: of this many nearest points
+                              # (the point among them), more are matched reliably (score, texture, window)
+                              # with frame t resized by it than without, by over `scale_margin`; there the
+                              # resized match stands (status by the usual checks) and is kept, not the
+                              # fallback's guess, where it is not found (scale is a surface's; 0: off)
+    "scale_margin": 4.0,      # ... (votes; 0: a plain majority)
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
@@ -113,7 +119,7 @@ def _check_gray(name: str, img) -> None:
         raise InputError(f"{name}: expected a non-empty (H, W) uint8 grey image, got {_describe(img)}")
 
 
-_ZERO_OK = ("dense_pixels", "neighbours")  # int options for which 0 is allowed
+_ZERO_OK = ("dense_pixels", "neighbours", "scale_votes")  # int options for which 0 is allowed
 
 
 def _check_options(options: dict) -> None:
@@ -527,11 +533,11 @@ class DeepTracker:
             trusted = self._reliable(sc, on_border, eig, min_eig_threshold)
             est, sc, on_border = self._neighbour_search(prev_gray, next_gray, p, est, sc, on_border, trusted,
                                                         win_size, criteria)
-        factor = np.ones(len(p))
+        factor, voted = np.ones(len(p)), np.zeros(len(p), bool)
         unscaled = est, sc
         if self.options["scales"]:
-            est, sc, on_border, factor = self._scale_search(prev_gray, next_gray, p, est, sc, on_border, eig, top,
-                                                            win_size, criteria, min_eig_threshold)
+            est, sc, on_border, factor, voted = self._scale_search(prev_gray, next_gray, p, est, sc, on_border, eig,
+                                                                   top, win_size, criteria, min_eig_threshold)
         if self.options["refine"]:
             for f in np.unique(factor):
                 sel = np.flatnonzero(factor == f)
@@ -551,10 +557,10 @@ class DeepTracker:
             found[sel] &= np.abs(back.points - pts[sel]).max(1) < self.options["fb_check"]
         if fb:
             # a resized match stands only where it is found (score, texture, bounds, backward check) and
-            # scores scale_threshold (the best of several searches needs a higher bar): elsewhere the
-            # point goes back to its own unscaled match (then to the fallback). The backward pass takes
-            # its resized matches on score alone: it only checks.
-            back_to = np.flatnonzero((factor != 1) & (~found[idx] | (sc < self.options["scale_threshold"])))
+            # scores scale_threshold (the best of several searches needs a higher bar), or where its region
+            # voted for its factor: elsewhere the point goes back to its own unscaled match (then to the
+            # fallback). The backward pass takes its resized matches on score alone: it only checks.
+            back_to = np.flatnonzero((factor != 1) & ~voted & (~found[idx] | (sc < self.options["scale_threshold"])))
             found[idx[back_to]] = False
             if len(back_to):
                 e1 = unscaled[0][back_to]
@@ -562,15 +568,17 @@ class DeepTracker:
                     e1 = self._refine(prev_gray, next_gray, p[back_to], e1, win_size, criteria, min_eig_threshold)
                 out[idx[back_to]], score[idx[back_to]] = e1.astype(np.float32), unscaled[1][back_to]
         if fb and self.options["fallback"]:
+            # a region's resized match, found or not, is a better guess than the neighbours' motion (their
+            # motion at scale 1 refined at scale 1, measured on the shared pairs): left alone
             out[idx] = self._fallback(prev_gray, next_gray, p, out[idx], found[idx], score[idx], win_size,
-                                      criteria, min_eig_threshold)
+                                      criteria, min_eig_threshold, keep=voted)
         return TrackResult(out, found, score, min_eig)
 
-    def _fallback(self, prev_gray, next_gray, p, est, found, sc, win_size, criteria, min_eig_threshold):
+    def _fallback(self, prev_gray, next_gray, p, est, found, sc, win_size, criteria, min_eig_threshold, keep=None):
         """Points whose own match scored under ``score_threshold`` (status 0) moved by the median motion
         of their ``neighbours`` nearest found points where those agree (``fallback_spread``), then
-        refined by Lucas-Kanade where it agrees."""
-        low = np.flatnonzero(sc < self.options["score_threshold"])
+        refined by Lucas-Kanade where it agrees. ``keep`` (bool per point): points left where they are."""
+        low = np.flatnonzero((sc < self.options["score_threshold"]) & (True if keep is None else ~keep))
         if len(low) == 0 or self.options["neighbours"] < 1 or found.sum() < 2:
             return est
         flow, spread = self._neighbour_flow(p, est.astype(np.float64) - p, found, with_spread=True, at=low)
@@ -617,12 +625,13 @@ class DeepTracker:
         """Points under ``score_threshold`` searched again, on the plain search's last two levels from
         their own estimate and then around their trusted neighbours' motion, with the query features of
         ``prev_gray`` resized by each factor of ``scales`` (all factors in the same batched searches);
-        the best factor's result replaces the point's where its tracking score is higher. Returns the
-        estimates, scores, border flags and each point's winning factor (1: none)."""
-        factor = np.ones(len(p))
+        the best factor's result replaces the point's where its tracking score is higher, or, where the
+        point's region votes for a factor (``scale_votes``), that factor's. Returns the estimates,
+        scores, border flags, each point's winning factor (1: none) and whether its region chose it."""
+        factor, voted = np.ones(len(p)), np.zeros(len(p), bool)
         low = np.flatnonzero(sc < self.options["score_threshold"])
         if len(low) == 0:
-            return est, sc, on_border, factor
+            return est, sc, on_border, factor, voted
         fs = [float(f) for f in self.options["scales"]]
         m = len(low)
         rows, rf = np.tile(low, len(fs)), np.repeat(fs, m)  # row i * m + j: point low[j] at factor fs[i]
@@ -652,10 +661,44 @@ class DeepTracker:
                 e2[sub[won]], s2[sub[won]], b2[sub[won]] = e3[won], s3[won], b3[won]
         pick = s2.reshape(len(fs), m).argmax(0) * m + np.arange(m)  # each point's best factor
         won = s2[pick] > sc[low]
+        if self.options["scale_votes"] > 0:
+            # reliable matches per factor (row 0: unscaled, every point; then each factor, its low points)
+            reliable = np.zeros((len(fs) + 1, len(p)))
+            reliable[0] = self._reliable(sc, on_border, eig, min_eig_threshold)
+            reliable[1:, low] = self._reliable(s2, b2, eig[rows], min_eig_threshold).reshape(len(fs), m)
+            votes = reliable[:, self._nearest(p, low, self.options["scale_votes"])].sum(2)  # (1 + factors, m)
+            votes[0] += self.options["scale_margin"]
+            region = votes.argmax(0)  # 0: unscaled (ties too)
+            chosen = region > 0
+            pick[chosen] = (region[chosen] - 1) * m + np.flatnonzero(chosen)
+            won |= chosen
+            voted[low[chosen]] = True
         sel, pick = low[won], pick[won]
         est, sc, on_border = est.copy(), sc.copy(), on_border.copy()
         est[sel], sc[sel], on_border[sel], factor[sel] = e2[pick], s2[pick], b2[pick], rf[pick]
-        return est, sc, on_border, factor
+        return est, sc, on_border, factor, voted
+
+    def _nearest(self, p: np.ndarray, at: np.ndarray, k: int) -> np.ndarray:
+        """Indices ``(len(at), k')`` of each point of index ``at`` (first) and its ``k' - 1`` nearest other
+        points, ``k' = min(k, 1 + candidates)``, among at most ``neighbour_pool`` candidates (evenly
+        subsampled); distances in blocks, so memory stays linear in the number of points."""
+        pool = np.arange(len(p))
+        cap = self.options["neighbour_pool"]
+        if len(pool) > cap:
+            pool = pool[np.linspace(0, len(pool) - 1, cap).round().astype(np.int64)]
+        others = min(k - 1, len(pool) - 1)  # the point itself may be a candidate: one fewer for sure
+        out = np.empty((len(at), 1 + max(others, 0)), np.int64)
+        out[:, 0] = at
+        if others < 1:
+            return out
+        cand = torch.from_numpy(p[pool])
+        rows = max(1, (1 << 22) // len(pool))
+        for a in range(0, len(at), rows):
+            block = at[a:a + rows]
+            d = torch.cdist(torch.from_numpy(p[block]), cand)
+            d.masked_fill_(torch.from_numpy(block[:, None] == pool[None, :]), float("inf"))  # not itself again
+            out[a:a + rows, 1:] = pool[d.topk(others, largest=False).indices.numpy()]
+        return out
 
     def _neighbour_flow(self, p: np.ndarray, flow: np.ndarray, trusted: np.ndarray, with_spread: bool = False,
                         at: np.ndarray | None = None):

@@ -261,11 +261,61 @@ def test_scaled_queries_on_crops_equal_whole_images():
     assert (out.found != ref.found).mean() <= 0.01
 
 
+def _half_zoomed(factor, h=240, w=480):
+    """A low-contrast, noisy frame t whose left half shrinks by ``factor`` about its centre in frame
+    t + 1 while its right half shifts: points well inside either part, their exact positions, and
+    which part they are in (True: the zoomed one)."""
+    img = 128 + (textured_image(h, w, 1).astype(np.float32) - 128) * 0.5
+    zoom = np.array([[factor, 0, w / 4 * (1 - factor) + 2.7], [0, factor, h / 2 * (1 - factor) - 1.9]])
+    shift = np.array([[1, 0, 3.3], [0, 1, 1.2]])
+    warp = [cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            for m in (zoom, shift)]
+    rng = np.random.default_rng(1)
+    a, b = (np.clip(x + rng.normal(0, 1, x.shape), 0, 255).astype(np.uint8)
+            for x in (img, np.where(np.arange(w) < w // 2, *warp)))
+    pts = cv2.goodFeaturesToTrack(a, 600, 0.01, 6).reshape(-1, 2)
+    zoomed = pts[:, 0] < 0.4 * w
+    truth = np.where(zoomed[:, None], pts @ zoom[:, :2].T + zoom[:, 2], pts @ shift[:, :2].T + shift[:, 2])
+    size = np.array([w, h])
+    keep = ((truth >= 20) & (truth < size - 20)).all(1) & ((pts >= 20) & (pts < size - 20)).all(1)
+    keep &= np.where(zoomed, truth[:, 0] < w / 2 - 30, pts[:, 0] > w / 2 + 30)  # off the seam in both frames
+    return a, b, pts[keep].astype(np.float32), truth[keep], zoomed[keep]
+
+
+@pytest.mark.parametrize("model", ["deeppt", "deeppt_fast"])
+def test_a_region_votes_for_its_factor(model):
+    """Where most of a region's points are matched reliably only with frame t resized (a dim surface
+    shrinking to 0.65), the region's factor places its low-score points, found or not (measured: 8 and
+    11 points more of them within 3 px); a region that only shifts is left exactly as it was."""
+    img, nxt, pts, truth, zoomed = _half_zoomed(0.65)
+    on = DeepTracker(model).track(img, nxt, pts, max_level=3)
+    off = DeepTracker(model, scale_votes=0).track(img, nxt, pts, max_level=3)
+    right_on = np.linalg.norm(on.points - truth, axis=1) <= 3
+    right_off = np.linalg.norm(off.points - truth, axis=1) <= 3
+    assert zoomed.sum() > 100 and (~zoomed).sum() > 100
+    assert right_on[zoomed].mean() >= right_off[zoomed].mean() + 0.05, (right_on[zoomed].mean(),
+                                                                         right_off[zoomed].mean())
+    assert right_on[on.found].mean() >= min(0.95, right_off[off.found].mean())
+    np.testing.assert_array_equal(on.points[~zoomed], off.points[~zoomed])
+    np.testing.assert_array_equal(on.found[~zoomed], off.found[~zoomed])
+
+
+def test_nearest_points_put_each_point_first_then_the_others_nearest_first():
+    tracker = DeepTracker()
+    p = np.array([[0, 0], [1, 0], [5, 0], [0, 0.5], [10, 10]], np.float64)
+    np.testing.assert_array_equal(tracker._nearest(p, np.array([0, 4]), 3), [[0, 3, 1], [4, 2, 1]])
+    np.testing.assert_array_equal(tracker._nearest(p, np.array([2]), 32), [[2, 1, 0, 3, 4]])  # all there are
+    np.testing.assert_array_equal(tracker._nearest(p[:1], np.array([0]), 32), [[0]])
+    dup = np.array([[3, 3], [3, 3], [9, 9]], np.float64)  # a point at another's place is another point
+    np.testing.assert_array_equal(tracker._nearest(dup, np.array([0, 1]), 2), [[0, 1], [1, 0]])
+
+
 def test_scale_threshold_gates_the_resized_matches():
-    """Out of reach (2 > any score), no resized match stands: the answer is the plain search's (without
-    the backward check, whose own pass takes resized matches on score alone, and the fallback)."""
+    """Out of reach (2 > any score), no resized match stands (with the regions' votes off, whose
+    matches stand without it): the answer is the plain search's (without the backward check, whose own
+    pass takes resized matches on score alone, and the fallback)."""
     img, nxt, pts, _ = _zoomed(0.75, 120, 160)
-    kw = dict(fb_check=0.0, fallback=False)
+    kw = dict(fb_check=0.0, fallback=False, scale_votes=0)
     plain = DeepTracker(scales=(), **kw).track(img, nxt, pts, max_level=3)
     gated = DeepTracker(scale_threshold=2.0, **kw).track(img, nxt, pts, max_level=3)
     free = DeepTracker(**kw).track(img, nxt, pts, max_level=3)
@@ -344,6 +394,9 @@ def test_cuda_matches_cpu(pair, points, precision):
     ({"scales": (float("nan"),)}, "option scales: expected a tuple of factors in"),
     ({"scales": (True,)}, "option scales: expected a tuple of factors in"),
     ({"scales": ("0.8",)}, "option scales: expected a tuple of factors in"),
+    ({"scale_votes": -1}, "option scale_votes: expected an int >= 0"),
+    ({"scale_votes": 2.5}, "option scale_votes: expected an int >= 0"),
+    ({"scale_margin": -1.0}, "option scale_margin: expected a finite float >= 0"),
 ])
 def test_constructor_checks(kwargs, match):
     with pytest.raises(InputError, match=match):
