@@ -27,7 +27,10 @@ HALF_RF = RECEPTIVE_FIELD // 2
 DETECT_BATCH = 1 << 12
 
 DEFAULTS = {
-    "score_threshold": 0.75,  # status 0 when the tracking score (sigmoid of the score head) is below
+    "score_threshold": 0.5,   # status 0 when the tracking score (sigmoid of the score head) is below (0.5:
+                              # the head's own boundary, a match more likely true than false)
+    "trust_threshold": 0.75,  # a match scoring at least this is trusted: a neighbour for the searches below,
+                              # a voter for its region, and neither searched again nor moved by the fallback
     "fb_check": 1.0,          # > 0: status 0 unless tracking back from the result returns within this (px)
     "level_step": 2,          # coarse-to-fine searches every this many levels from the top down, then
                               # level 0 (3, 1, 0 for maxLevel 3); 1: every level
@@ -35,12 +38,12 @@ DEFAULTS = {
     "klt_hypothesis": False,  # also search, at level 0, around where pyramidal Lucas-Kanade went
     "neighbours": 8,          # > 0: also search, at level 0, around the median motion of this many nearest
                               # other points whose first match is trusted (0: off)
-    "fallback": True,         # a point left with a score under score_threshold (status 0) is placed by the
-                              # median motion of its `neighbours` nearest found points (refined by LK)
+    "fallback": True,         # a point left not found (status 0) with a score under trust_threshold is placed
+                              # by the median motion of its `neighbours` nearest found points (refined by LK)
     "fallback_spread": 4.0,   # ... only where those neighbours agree: the median of their flows' distances
                               # (larger coordinate) from their median flow is at most this (px)
     "neighbour_pool": 4096,   # at most this many trusted points (evenly subsampled) serve as neighbours
-    "scales": (0.8, 1.25),    # points still under score_threshold are searched again with frame t resized by
+    "scales": (0.8, 1.25),    # points still under trust_threshold are searched again with frame t resized by
                               # each of these factors (a surface shrinking or growing between the frames);
                               # the highest tracking score wins. (): off
     "scale_threshold": 0.9,   # ... and such a match stands only where the point is found and its score
@@ -50,7 +53,8 @@ DEFAULTS = {
                               # with frame t resized by it than without, by over `scale_margin`; there the
                               # resized match stands (status by the usual checks) and is kept, not the
                               # fallback's guess, where it is not found (scale is a surface's; 0: off)
-    "scale_margin": 4.0,      # ... (votes; 0: a plain majority)
+    "scale_margin": 4.0,      # ... (votes; 0: any factor with more votes than no resizing wins; the regions
+                              # are the scale_votes nearest among at most neighbour_pool points)
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
@@ -120,6 +124,7 @@ def _check_gray(name: str, img) -> None:
 
 
 _ZERO_OK = ("dense_pixels", "neighbours", "scale_votes")  # int options for which 0 is allowed
+_MAXIMA = {"scale_votes": 256}  # int options with an upper bound (memory: a row of indices per point)
 
 
 def _check_options(options: dict) -> None:
@@ -146,7 +151,7 @@ def _check_options(options: dict) -> None:
             ok = value in ("auto", "fp32", "bf16")
         elif isinstance(default, int):
             ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)) \
-                and value >= (0 if key in _ZERO_OK else 1)
+                and (0 if key in _ZERO_OK else 1) <= value <= _MAXIMA.get(key, value)
         else:
             ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)) \
                 and bool(np.isfinite(value)) and value >= 0
@@ -155,6 +160,8 @@ def _check_options(options: dict) -> None:
                 type(default), "a finite float >= 0")
             if key in _ZERO_OK:
                 kind = "an int >= 0"
+            if key in _MAXIMA:
+                kind += f" and <= {_MAXIMA[key]}"
             raise InputError(f"DeepTracker: option {key}: expected {kind}, got {_describe(value)}")
 
 
@@ -472,11 +479,12 @@ class DeepTracker:
         (``fb_check``) tracking back from the result returns within ``fb_check`` px of the point.
         ``win_size``, ``criteria`` and ``min_eig_threshold`` also drive the final Lucas-Kanade
         refinement (seeded by the deep estimate, see :data:`DEFAULTS`). With ``scales``, points under
-        ``score_threshold`` are searched again with frame t resized; such a match stands only where the
-        point is then found and its score reaches ``scale_threshold``. With ``fallback`` (and
-        ``neighbours`` > 0), points whose score is under ``score_threshold`` get the median motion of
-        their ``neighbours`` nearest found points where those agree within ``fallback_spread``
-        (refined by Lucas-Kanade where it agrees) and keep ``found`` False. ``min_eigenvalues`` is
+        ``trust_threshold`` are searched again with frame t resized; such a match stands only where the
+        point is then found and its score reaches ``scale_threshold``, or where its region votes for
+        the factor (``scale_votes``). With ``fallback`` (and ``neighbours`` > 0), points not found whose
+        score is under ``trust_threshold`` get the median motion of their ``neighbours`` nearest found
+        points where those agree within ``fallback_spread`` (refined by Lucas-Kanade where it agrees)
+        and keep ``found`` False. ``min_eigenvalues`` is
         accepted for callers that ask for ``min_eig``; it is always computed. Bad arguments raise
         :class:`~cvdeeppt.InputError`.
         """
@@ -534,7 +542,7 @@ class DeepTracker:
             est, sc, on_border = self._neighbour_search(prev_gray, next_gray, p, est, sc, on_border, trusted,
                                                         win_size, criteria)
         factor, voted = np.ones(len(p)), np.zeros(len(p), bool)
-        unscaled = est, sc
+        unscaled = est, sc, on_border
         if self.options["scales"]:
             est, sc, on_border, factor, voted = self._scale_search(prev_gray, next_gray, p, est, sc, on_border, eig,
                                                                    top, win_size, criteria, min_eig_threshold)
@@ -547,38 +555,49 @@ class DeepTracker:
         out[idx] = est.astype(np.float32)
         score[idx] = sc
         # as cv2: a patch without texture (minimum-eigenvalue measure under the threshold) is not found
-        found[idx] = inside & self._reliable(sc, on_border, eig, min_eig_threshold)
-        if fb and self.options["fb_check"] > 0 and found.any():
-            # forward-backward check: track the found points back from where they went, from scratch (the
-            # backward pass searches resized features too, for its own low-score points)
-            sel = np.flatnonzero(found)
-            back = self._track(next_gray, prev_gray, out[sel], None, max_level, win_size, criteria,
-                               min_eig_threshold, fb=False)
-            found[sel] &= np.abs(back.points - pts[sel]).max(1) < self.options["fb_check"]
+        found[idx] = inside & self._reliable(sc, on_border, eig, min_eig_threshold, self.options["score_threshold"])
         if fb:
+            found[idx] = self._checked_back(prev_gray, next_gray, p, out[idx], found[idx], max_level, win_size,
+                                            criteria, min_eig_threshold)
             # a resized match stands only where it is found (score, texture, bounds, backward check) and
             # scores scale_threshold (the best of several searches needs a higher bar), or where its region
             # voted for its factor: elsewhere the point goes back to its own unscaled match (then to the
-            # fallback). The backward pass takes its resized matches on score alone: it only checks.
+            # fallback). The backward pass takes its resized matches on score or its region's vote alone:
+            # it only checks.
             back_to = np.flatnonzero((factor != 1) & ~voted & (~found[idx] | (sc < self.options["scale_threshold"])))
-            found[idx[back_to]] = False
             if len(back_to):
                 e1 = unscaled[0][back_to]
                 if self.options["refine"]:
                     e1 = self._refine(prev_gray, next_gray, p[back_to], e1, win_size, criteria, min_eig_threshold)
                 out[idx[back_to]], score[idx[back_to]] = e1.astype(np.float32), unscaled[1][back_to]
+                # and not found, whatever its score: its own match was not trusted and the resized one
+                # failed (as their own status, such points are wrong more often; the fallback places them
+                # better, measured on the shared pairs)
+                found[idx[back_to]] = False
         if fb and self.options["fallback"]:
             # a region's resized match, found or not, is a better guess than the neighbours' motion (their
             # motion at scale 1 refined at scale 1, measured on the shared pairs): left alone
             out[idx] = self._fallback(prev_gray, next_gray, p, out[idx], found[idx], score[idx], win_size,
-                                      criteria, min_eig_threshold, keep=voted)
+                                      criteria, min_eig_threshold, keep=voted & inside)
         return TrackResult(out, found, score, min_eig)
 
+    def _checked_back(self, prev_gray, next_gray, p, est, found, max_level, win_size, criteria, min_eig_threshold):
+        """``found`` (bool per point) and, with ``fb_check``, tracking back from ``est`` to ``prev_gray``
+        (from scratch: the backward pass searches resized features too, for its own low-score points)
+        returns within ``fb_check`` px of ``p``."""
+        found = found.copy()
+        if self.options["fb_check"] > 0 and found.any():
+            sel = np.flatnonzero(found)
+            back = self._track(next_gray, prev_gray, np.asarray(est, np.float32)[sel], None, max_level, win_size,
+                               criteria, min_eig_threshold, fb=False)
+            found[sel] = np.abs(back.points - p[sel]).max(1) < self.options["fb_check"]
+        return found
+
     def _fallback(self, prev_gray, next_gray, p, est, found, sc, win_size, criteria, min_eig_threshold, keep=None):
-        """Points whose own match scored under ``score_threshold`` (status 0) moved by the median motion
+        """Points not found whose own match scored under ``trust_threshold`` moved by the median motion
         of their ``neighbours`` nearest found points where those agree (``fallback_spread``), then
         refined by Lucas-Kanade where it agrees. ``keep`` (bool per point): points left where they are."""
-        low = np.flatnonzero((sc < self.options["score_threshold"]) & (True if keep is None else ~keep))
+        low = np.flatnonzero((sc < self.options["trust_threshold"]) & ~found & (True if keep is None else ~keep))
         if len(low) == 0 or self.options["neighbours"] < 1 or found.sum() < 2:
             return est
         flow, spread = self._neighbour_flow(p, est.astype(np.float64) - p, found, with_spread=True, at=low)
@@ -597,10 +616,12 @@ class DeepTracker:
         """Bytes of the feature pyramids of two ``h x w`` images (the coarser levels add a third)."""
         return int(2 * h * w * 4 / 3 * self.net.config["out_channels"] * self.dtype.itemsize)
 
-    def _reliable(self, sc, on_border, eig, min_eig_threshold) -> np.ndarray:
-        """Peak off the window border, score and texture at their thresholds (status, before the image
-        bounds and the backward check)."""
-        return ~on_border & (sc >= self.options["score_threshold"]) & (eig >= min_eig_threshold)
+    def _reliable(self, sc, on_border, eig, min_eig_threshold, threshold=None) -> np.ndarray:
+        """Peak off the window border, texture at its threshold and the score at ``threshold`` (default
+        ``trust_threshold``: a trusted match; ``score_threshold``: the status, before the image bounds
+        and the backward check)."""
+        threshold = self.options["trust_threshold"] if threshold is None else threshold
+        return ~on_border & (sc >= threshold) & (eig >= min_eig_threshold)
 
     def _neighbour_search(self, prev_gray, next_gray, p, est, sc, on_border, trusted, win_size, criteria):
         """A second level-0 search where the neighbours' motion points 2 px or more elsewhere.
@@ -622,14 +643,14 @@ class DeepTracker:
 
     def _scale_search(self, prev_gray, next_gray, p, est, sc, on_border, eig, top, win_size, criteria,
                       min_eig_threshold):
-        """Points under ``score_threshold`` searched again, on the plain search's last two levels from
+        """Points under ``trust_threshold`` searched again, on the plain search's last two levels from
         their own estimate and then around their trusted neighbours' motion, with the query features of
         ``prev_gray`` resized by each factor of ``scales`` (all factors in the same batched searches);
         the best factor's result replaces the point's where its tracking score is higher, or, where the
         point's region votes for a factor (``scale_votes``), that factor's. Returns the estimates,
         scores, border flags, each point's winning factor (1: none) and whether its region chose it."""
         factor, voted = np.ones(len(p)), np.zeros(len(p), bool)
-        low = np.flatnonzero(sc < self.options["score_threshold"])
+        low = np.flatnonzero(sc < self.options["trust_threshold"])
         if len(low) == 0:
             return est, sc, on_border, factor, voted
         fs = [float(f) for f in self.options["scales"]]
@@ -663,14 +684,16 @@ class DeepTracker:
         won = s2[pick] > sc[low]
         if self.options["scale_votes"] > 0:
             # reliable matches per factor (row 0: unscaled, every point; then each factor, its low points)
-            reliable = np.zeros((len(fs) + 1, len(p)))
+            reliable = np.zeros((len(fs) + 1, len(p)), bool)
             reliable[0] = self._reliable(sc, on_border, eig, min_eig_threshold)
             reliable[1:, low] = self._reliable(s2, b2, eig[rows], min_eig_threshold).reshape(len(fs), m)
-            votes = reliable[:, self._nearest(p, low, self.options["scale_votes"])].sum(2)  # (1 + factors, m)
+            near = self._nearest(p, low, self.options["scale_votes"])
+            votes = np.stack([r[near].sum(1) for r in reliable]).astype(np.float64)  # (1 + factors, m)
             votes[0] += self.options["scale_margin"]
             region = votes.argmax(0)  # 0: unscaled (ties too)
-            chosen = region > 0
-            pick[chosen] = (region[chosen] - 1) * m + np.flatnonzero(chosen)
+            at = (np.maximum(region, 1) - 1) * m + np.arange(m)
+            chosen = (region > 0) & ~b2[at]  # a peak on its window's border places nothing
+            pick[chosen] = at[chosen]
             won |= chosen
             voted[low[chosen]] = True
         sel, pick = low[won], pick[won]

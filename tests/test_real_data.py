@@ -59,8 +59,8 @@ def test_beats_forward_backward_klt_by_10_points(results, method, name):
 
 
 @_xfail({
-    ("deep_fast", "sintel_final"): ("measured on OpenCV 4.14 deep_fast 75.04/81.70/86.28 % vs its DIS "
-                                    "71.87/81.51/86.33 % at 1/2/3 px", OPENCV4),
+    ("deep_fast", "sintel_final"): (("measured on OpenCV 4.14 deep_fast 75.04/81.70/86.28 % vs its DIS "
+                                     "71.87/81.51/86.33 % at 1/2/3 px"), OPENCV4),
 })
 def test_beats_dis(results, method, name):
     a = _acc(results, name)

@@ -8,7 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cvdeeppt import DeepTracker, InputError
+from cvdeeppt import DEFAULTS, DeepTracker, InputError
 from tests.conftest import textured_image
 
 
@@ -144,7 +144,7 @@ def test_fallback_places_untrackable_points_by_their_found_neighbours():
     np.testing.assert_array_equal(r_strict.points[:20][~moved], r_off.points[:20][~moved])
     np.testing.assert_array_equal(r_on.found, r_off.found)
     np.testing.assert_array_equal(r_on.score, r_off.score)
-    kept = r_on.score >= on.options["score_threshold"]  # found or not: their own match stands
+    kept = (r_on.score >= on.options["trust_threshold"]) | r_on.found  # trusted or found: their own match stands
     np.testing.assert_array_equal(r_on.points[kept], r_off.points[kept])
 
 
@@ -199,7 +199,7 @@ def test_scale_search_finds_points_on_a_zoomed_image(model):
     right_off = np.linalg.norm(r_off.points - truth, axis=1) <= 3
     assert len(pts) > 100 and right_on.mean() >= right_off.mean() + 0.05, (right_on.mean(), right_off.mean())
     # points whose own match scored at the threshold are not searched again: they stay where they went
-    kept = r_off.score >= off.options["score_threshold"]
+    kept = r_off.score >= off.options["trust_threshold"]
     assert kept.sum() > 20
     np.testing.assert_array_equal(r_on.points[kept], r_off.points[kept])
     # a match of resized features stands only where it is found: more points found, as often right
@@ -263,16 +263,18 @@ def test_scaled_queries_on_crops_equal_whole_images():
 
 def _half_zoomed(factor, h=240, w=480):
     """A low-contrast, noisy frame t whose left half shrinks by ``factor`` about its centre in frame
-    t + 1 while its right half shifts: points well inside either part, their exact positions, and
-    which part they are in (True: the zoomed one)."""
+    t + 1 while its right half shifts (and gets noisier, so that some of its points score low too):
+    points well inside either part, their exact positions, and which part they are in (True: the
+    zoomed one)."""
     img = 128 + (textured_image(h, w, 1).astype(np.float32) - 128) * 0.5
     zoom = np.array([[factor, 0, w / 4 * (1 - factor) + 2.7], [0, factor, h / 2 * (1 - factor) - 1.9]])
     shift = np.array([[1, 0, 3.3], [0, 1, 1.2]])
     warp = [cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
             for m in (zoom, shift)]
     rng = np.random.default_rng(1)
-    a, b = (np.clip(x + rng.normal(0, 1, x.shape), 0, 255).astype(np.uint8)
-            for x in (img, np.where(np.arange(w) < w // 2, *warp)))
+    noise = np.where(np.arange(w) < w // 2, 1.0, 12.0)
+    a, b = (np.clip(x + rng.normal(0, 1, x.shape) * sd, 0, 255).astype(np.uint8)
+            for x, sd in ((img, 1.0), (np.where(np.arange(w) < w // 2, *warp), noise)))
     pts = cv2.goodFeaturesToTrack(a, 600, 0.01, 6).reshape(-1, 2)
     zoomed = pts[:, 0] < 0.4 * w
     truth = np.where(zoomed[:, None], pts @ zoom[:, :2].T + zoom[:, 2], pts @ shift[:, :2].T + shift[:, 2])
@@ -285,14 +287,15 @@ def _half_zoomed(factor, h=240, w=480):
 @pytest.mark.parametrize("model", ["deeppt", "deeppt_fast"])
 def test_a_region_votes_for_its_factor(model):
     """Where most of a region's points are matched reliably only with frame t resized (a dim surface
-    shrinking to 0.65), the region's factor places its low-score points, found or not (measured: 8 and
-    11 points more of them within 3 px); a region that only shifts is left exactly as it was."""
+    shrinking to 0.65), the region's factor places its low-score points, found or not; a region that
+    only shifts is left exactly as it was, its low-score points included."""
     img, nxt, pts, truth, zoomed = _half_zoomed(0.65)
     on = DeepTracker(model).track(img, nxt, pts, max_level=3)
     off = DeepTracker(model, scale_votes=0).track(img, nxt, pts, max_level=3)
     right_on = np.linalg.norm(on.points - truth, axis=1) <= 3
     right_off = np.linalg.norm(off.points - truth, axis=1) <= 3
     assert zoomed.sum() > 100 and (~zoomed).sum() > 100
+    assert (off.score[~zoomed] < DEFAULTS["trust_threshold"]).sum() >= 10  # the shifted half has some too
     assert right_on[zoomed].mean() >= right_off[zoomed].mean() + 0.05, (right_on[zoomed].mean(),
                                                                          right_off[zoomed].mean())
     assert right_on[on.found].mean() >= min(0.95, right_off[off.found].mean())
@@ -308,6 +311,23 @@ def test_nearest_points_put_each_point_first_then_the_others_nearest_first():
     np.testing.assert_array_equal(tracker._nearest(p[:1], np.array([0]), 32), [[0]])
     dup = np.array([[3, 3], [3, 3], [9, 9]], np.float64)  # a point at another's place is another point
     np.testing.assert_array_equal(tracker._nearest(dup, np.array([0, 1]), 2), [[0, 1], [1, 0]])
+    pooled = DeepTracker(neighbour_pool=2)  # candidates: points 0 and 4 (evenly subsampled)
+    np.testing.assert_array_equal(pooled._nearest(p, np.array([0, 2]), 3), [[0, 4], [2, 0]])
+
+
+def test_the_fallback_leaves_kept_points_where_they_are(pair, points):
+    tracker = DeepTracker()
+    p = points.astype(np.float64)
+    est = (p + 3.0).astype(np.float32)
+    found, sc = np.zeros(len(p), bool), np.zeros(len(p), np.float32)
+    found[::2] = True  # neighbours for the others, all low-score and not found
+    kw = dict(win_size=(21, 21), criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01),
+              min_eig_threshold=1e-4)
+    moved = tracker._fallback(pair[0], pair[1], p, est, found, sc, **kw)
+    assert (np.abs(moved[1::2] - est[1::2]).max(1) > 0).mean() > 0.5  # it does move them otherwise
+    np.testing.assert_array_equal(moved[::2], est[::2])  # found points never move
+    keep = np.ones(len(p), bool)
+    np.testing.assert_array_equal(tracker._fallback(pair[0], pair[1], p, est, found, sc, keep=keep, **kw), est)
 
 
 def test_scale_threshold_gates_the_resized_matches():
@@ -319,9 +339,17 @@ def test_scale_threshold_gates_the_resized_matches():
     plain = DeepTracker(scales=(), **kw).track(img, nxt, pts, max_level=3)
     gated = DeepTracker(scale_threshold=2.0, **kw).track(img, nxt, pts, max_level=3)
     free = DeepTracker(**kw).track(img, nxt, pts, max_level=3)
+    # votes out of reach too: the same answer as with them off
+    unvoted = DeepTracker(scale_threshold=2.0, scale_margin=1e9, **{**kw, "scale_votes": 32}).track(
+        img, nxt, pts, max_level=3)
+    np.testing.assert_array_equal(unvoted.points, gated.points)
+    np.testing.assert_array_equal(unvoted.found, gated.found)
     np.testing.assert_array_equal(gated.points, plain.points)
-    np.testing.assert_array_equal(gated.found, plain.found)
     np.testing.assert_array_equal(gated.score, plain.score)
+    # a point whose resized match was turned down is not found, whatever its own score (so only points
+    # searched again, under trust_threshold, can lose their status); the others' status is the plain one's
+    differs = gated.found != plain.found
+    assert not (differs & (plain.score >= DEFAULTS["trust_threshold"])).any() and not gated.found[differs].any()
     assert free.found.sum() > plain.found.sum()
 
 
@@ -395,7 +423,8 @@ def test_cuda_matches_cpu(pair, points, precision):
     ({"scales": (True,)}, "option scales: expected a tuple of factors in"),
     ({"scales": ("0.8",)}, "option scales: expected a tuple of factors in"),
     ({"scale_votes": -1}, "option scale_votes: expected an int >= 0"),
-    ({"scale_votes": 2.5}, "option scale_votes: expected an int >= 0"),
+    ({"scale_votes": 2.5}, "option scale_votes: expected an int >= 0 and <= 256"),
+    ({"scale_votes": 257}, "option scale_votes: expected an int >= 0 and <= 256"),
     ({"scale_margin": -1.0}, "option scale_margin: expected a finite float >= 0"),
 ])
 def test_constructor_checks(kwargs, match):
