@@ -48,10 +48,10 @@ def _acc(results, name):
 
 
 @_xfail({
-    ("deep", "sintel_clean"): "measured deep 78.3/83.8 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep", "sintel_final"): "measured deep 75.4/86.9 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep_fast", "sintel_clean"): "measured deep_fast 76.1/80.6 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep_fast", "sintel_final"): "measured deep_fast 75.0/86.3 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep", "sintel_clean"): "measured deep 78.2/83.8 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep", "sintel_final"): "measured deep 75.6/87.1 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_fast", "sintel_clean"): "measured deep_fast 76.2/80.7 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_fast", "sintel_final"): "measured deep_fast 74.9/86.3 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, method, name):
     a = _acc(results, name)
@@ -59,8 +59,8 @@ def test_beats_forward_backward_klt_by_10_points(results, method, name):
 
 
 @_xfail({
-    ("deep_fast", "sintel_final"): (("measured on OpenCV 4.14 deep_fast 75.04/81.70/86.28 % vs its DIS "
-                                     "71.87/81.51/86.33 % at 1/2/3 px"), OPENCV4),
+    ("deep_fast", "sintel_final"): (("measured on OpenCV 4.14 deep_fast 74.89/81.65/86.33 % vs its DIS "
+                                     "71.87/81.51/86.33 % at 1/2/3 px (level at 3 px)"), OPENCV4),
 })
 def test_beats_dis(results, method, name):
     a = _acc(results, name)
