@@ -244,14 +244,16 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     nextPts : ndarray
         float32, the shape of ``prevPts``. Points that are not finite or lie outside the image (huge
         coordinates included) come back as given with status 0; so do points whose initial guess is
-        not finite. A point whose own match scored under 0.75 (status 0) is placed by the median motion
-        of its 8 nearest found points where those agree within 4 px, refined by Lucas-Kanade where
-        that agrees (the tracker's ``fallback``): a best guess, still with status 0.
+        not finite. A point not found whose own match scored under 0.75 (the tracker's
+        ``trust_threshold``) is placed by the median motion of its 8 nearest found points where those
+        agree within 4 px, refined by Lucas-Kanade where that agrees (the tracker's ``fallback``): a
+        best guess, still with status 0.
     status : ndarray
         ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
-        window, its tracking score at least 0.75, its patch textured as cv2's ``minEigThreshold`` rule
-        asks, and tracked back from its new position it returns within 1 px: the tracker's
-        ``fb_check``), else 0.
+        window, its tracking score at least 0.5 (the tracker's ``score_threshold``), its patch textured
+        as cv2's ``minEigThreshold`` rule asks, and tracked back from its new position it returns within
+        1 px: the tracker's ``fb_check``), else 0. A point scoring under 0.75 is searched again with
+        frame t resized; where that match is turned down, the point has status 0 whatever its score.
     err : ndarray
         ``(N, 1)`` float32: ``1 - score`` in [0, 1] (0 for points that were not tracked at all).
     Empty ``prevPts`` returns ``(None, None, None)``, as cv2.

@@ -28,9 +28,10 @@ DETECT_BATCH = 1 << 12
 
 DEFAULTS = {
     "score_threshold": 0.5,   # status 0 when the tracking score (sigmoid of the score head) is below (0.5:
-                              # the head's own boundary, a match more likely true than false)
-    "trust_threshold": 0.75,  # a match scoring at least this is trusted: a neighbour for the searches below,
-                              # a voter for its region, and neither searched again nor moved by the fallback
+                              # the head's decision boundary, trained on balanced true and false matches)
+    "trust_threshold": 0.75,  # a match scoring at least this is trusted: a neighbour for the neighbour search
+                              # and a voter for its region, neither searched again with resized features
+                              # nor moved by the fallback (whose motion comes from found points)
     "fb_check": 1.0,          # > 0: status 0 unless tracking back from the result returns within this (px)
     "level_step": 2,          # coarse-to-fine searches every this many levels from the top down, then
                               # level 0 (3, 1, 0 for maxLevel 3); 1: every level
@@ -42,7 +43,8 @@ DEFAULTS = {
                               # by the median motion of its `neighbours` nearest found points (refined by LK)
     "fallback_spread": 4.0,   # ... only where those neighbours agree: the median of their flows' distances
                               # (larger coordinate) from their median flow is at most this (px)
-    "neighbour_pool": 4096,   # at most this many trusted points (evenly subsampled) serve as neighbours
+    "neighbour_pool": 4096,   # at most this many points (evenly subsampled) serve as neighbours (trusted ones,
+                              # or found ones for the fallback) and as a region's voters
     "scales": (0.8, 1.25),    # points still under trust_threshold are searched again with frame t resized by
                               # each of these factors (a surface shrinking or growing between the frames);
                               # the highest tracking score wins. (): off
@@ -481,7 +483,8 @@ class DeepTracker:
         refinement (seeded by the deep estimate, see :data:`DEFAULTS`). With ``scales``, points under
         ``trust_threshold`` are searched again with frame t resized; such a match stands only where the
         point is then found and its score reaches ``scale_threshold``, or where its region votes for
-        the factor (``scale_votes``). With ``fallback`` (and ``neighbours`` > 0), points not found whose
+        the factor (``scale_votes``; its peak off the window border); elsewhere the point goes back to
+        its own match, not found whatever its score. With ``fallback`` (and ``neighbours`` > 0), points not found whose
         score is under ``trust_threshold`` get the median motion of their ``neighbours`` nearest found
         points where those agree within ``fallback_spread`` (refined by Lucas-Kanade where it agrees)
         and keep ``found`` False. ``min_eigenvalues`` is
@@ -542,7 +545,7 @@ class DeepTracker:
             est, sc, on_border = self._neighbour_search(prev_gray, next_gray, p, est, sc, on_border, trusted,
                                                         win_size, criteria)
         factor, voted = np.ones(len(p)), np.zeros(len(p), bool)
-        unscaled = est, sc, on_border
+        unscaled = est, sc
         if self.options["scales"]:
             est, sc, on_border, factor, voted = self._scale_search(prev_gray, next_gray, p, est, sc, on_border, eig,
                                                                    top, win_size, criteria, min_eig_threshold)
@@ -703,8 +706,8 @@ class DeepTracker:
 
     def _nearest(self, p: np.ndarray, at: np.ndarray, k: int) -> np.ndarray:
         """Indices ``(len(at), k')`` of each point of index ``at`` (first) and its ``k' - 1`` nearest other
-        points, ``k' = min(k, 1 + candidates)``, among at most ``neighbour_pool`` candidates (evenly
-        subsampled); distances in blocks, so memory stays linear in the number of points."""
+        points, ``k' = 1 + min(k - 1, candidates - 1)``, among at most ``neighbour_pool`` candidates
+        (evenly subsampled); distances in blocks, so memory stays linear in the number of points."""
         pool = np.arange(len(p))
         cap = self.options["neighbour_pool"]
         if len(pool) > cap:

@@ -320,20 +320,24 @@ def test_the_fallback_leaves_kept_points_where_they_are(pair, points):
     p = points.astype(np.float64)
     est = (p + 3.0).astype(np.float32)
     found, sc = np.zeros(len(p), bool), np.zeros(len(p), np.float32)
-    found[::2] = True  # neighbours for the others, all low-score and not found
+    found[::2] = True  # neighbours for the others, all not found
+    sc[1::4] = 0.8  # of those, trusted ones (at trust_threshold 0.75)
+    sc[3::4] = 0.6  # and ones found-worthy by their score alone (score_threshold 0.5): not trusted
     kw = dict(win_size=(21, 21), criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01),
               min_eig_threshold=1e-4)
     moved = tracker._fallback(pair[0], pair[1], p, est, found, sc, **kw)
-    assert (np.abs(moved[1::2] - est[1::2]).max(1) > 0).mean() > 0.5  # it does move them otherwise
+    assert (np.abs(moved[3::4] - est[3::4]).max(1) > 0).mean() > 0.5  # untrusted and not found: moved
     np.testing.assert_array_equal(moved[::2], est[::2])  # found points never move
+    np.testing.assert_array_equal(moved[1::4], est[1::4])  # nor trusted ones
     keep = np.ones(len(p), bool)
     np.testing.assert_array_equal(tracker._fallback(pair[0], pair[1], p, est, found, sc, keep=keep, **kw), est)
 
 
 def test_scale_threshold_gates_the_resized_matches():
     """Out of reach (2 > any score), no resized match stands (with the regions' votes off, whose
-    matches stand without it): the answer is the plain search's (without the backward check, whose own
-    pass takes resized matches on score alone, and the fallback)."""
+    matches stand without it): the positions and scores are the plain search's (without the backward
+    check, whose own pass takes resized matches on score alone, and the fallback), and so is the status
+    except where a resized match was turned down."""
     img, nxt, pts, _ = _zoomed(0.75, 120, 160)
     kw = dict(fb_check=0.0, fallback=False, scale_votes=0)
     plain = DeepTracker(scales=(), **kw).track(img, nxt, pts, max_level=3)
@@ -349,6 +353,7 @@ def test_scale_threshold_gates_the_resized_matches():
     # a point whose resized match was turned down is not found, whatever its own score (so only points
     # searched again, under trust_threshold, can lose their status); the others' status is the plain one's
     differs = gated.found != plain.found
+    assert differs.any()  # this pair has such points (found at scale 1 with a score under trust_threshold)
     assert not (differs & (plain.score >= DEFAULTS["trust_threshold"])).any() and not gated.found[differs].any()
     assert free.found.sum() > plain.found.sum()
 
@@ -426,6 +431,7 @@ def test_cuda_matches_cpu(pair, points, precision):
     ({"scale_votes": 2.5}, "option scale_votes: expected an int >= 0 and <= 256"),
     ({"scale_votes": 257}, "option scale_votes: expected an int >= 0 and <= 256"),
     ({"scale_margin": -1.0}, "option scale_margin: expected a finite float >= 0"),
+    ({"trust_threshold": float("inf")}, "option trust_threshold: expected a finite float >= 0"),
 ])
 def test_constructor_checks(kwargs, match):
     with pytest.raises(InputError, match=match):
