@@ -33,6 +33,9 @@ DEFAULTS = {
                               # and a voter for its region, neither searched again with resized features
                               # nor moved by the fallback (whose motion comes from found points)
     "fb_check": 1.0,          # > 0: status 0 unless tracking back from the result returns within this (px)
+    "weak_check": 4.0,        # > 0: a found point scoring under trust_threshold keeps status 1 only where its
+                              # motion is within this (px, larger coordinate) of the median motion of its
+                              # `neighbours` nearest trusted points (it stays where it went; 0: off)
     "level_step": 2,          # coarse-to-fine searches every this many levels from the top down, then
                               # level 0 (3, 1, 0 for maxLevel 3); 1: every level
     "keep_initial": False,    # also search around the initial guess at every level below the top
@@ -559,9 +562,13 @@ class DeepTracker:
         score[idx] = sc
         # as cv2: a patch without texture (minimum-eigenvalue measure under the threshold) is not found
         found[idx] = inside & self._reliable(sc, on_border, eig, min_eig_threshold, self.options["score_threshold"])
+        doubted = np.zeros(len(p), bool)
         if fb:
             found[idx] = self._checked_back(prev_gray, next_gray, p, out[idx], found[idx], max_level, win_size,
                                             criteria, min_eig_threshold)
+            # (a resized match's status is decided below)
+            doubted = self._doubted(p, est, sc, on_border, eig, found[idx], min_eig_threshold) & (factor == 1)
+            found[idx[doubted]] = False
             # a resized match stands only where it is found (score, texture, bounds, backward check) and
             # scores scale_threshold (the best of several searches needs a higher bar), or where its region
             # voted for its factor: elsewhere the point goes back to its own unscaled match (then to the
@@ -579,10 +586,24 @@ class DeepTracker:
                 found[idx[back_to]] = False
         if fb and self.options["fallback"]:
             # a region's resized match, found or not, is a better guess than the neighbours' motion (their
-            # motion at scale 1 refined at scale 1, measured on the shared pairs): left alone
+            # motion at scale 1 refined at scale 1, measured on the shared pairs): left alone; so is a weak
+            # match its neighbours doubt (it passed the backward check)
             out[idx] = self._fallback(prev_gray, next_gray, p, out[idx], found[idx], score[idx], win_size,
-                                      criteria, min_eig_threshold, keep=voted & inside)
+                                      criteria, min_eig_threshold, keep=(voted & inside) | doubted)
         return TrackResult(out, found, score, min_eig)
+
+    def _doubted(self, p, est, sc, on_border, eig, found, min_eig_threshold) -> np.ndarray:
+        """Found points (bool per point) scoring under ``trust_threshold`` whose motion is more than
+        ``weak_check`` px (larger coordinate) from the median motion of their ``neighbours`` nearest
+        trusted points (none where either option is 0 or no other point is trusted)."""
+        doubted = np.zeros(len(p), bool)
+        weak = np.flatnonzero(found & (sc < self.options["trust_threshold"]))
+        if self.options["weak_check"] <= 0 or self.options["neighbours"] < 1 or len(weak) == 0:
+            return doubted
+        flow = est - p
+        nbr = self._neighbour_flow(p, flow, self._reliable(sc, on_border, eig, min_eig_threshold), at=weak)
+        doubted[weak] = np.abs(nbr - flow[weak]).max(1) > self.options["weak_check"]
+        return doubted
 
     def _checked_back(self, prev_gray, next_gray, p, est, found, max_level, win_size, criteria, min_eig_threshold):
         """``found`` (bool per point) and, with ``fb_check``, tracking back from ``est`` to ``prev_gray``

@@ -29,18 +29,11 @@ DATASETS = ["kitti2015_occ", "sintel_clean", "sintel_final"]
 MODELS = ["deep", "deep_fast"]  # model="deeppt" and model="deeppt_fast"
 
 
-OPENCV4 = cv2.__version__.startswith("4.")  # its DIS differs slightly from OpenCV 5's on the same pairs
-
-
 def _xfail(reasons):
-    """Parametrise over MODELS x DATASETS; pairs in ``reasons`` are expected failures with their measured gap.
-    A reason may come as ``(reason, condition)``: an expected failure only where ``condition`` holds."""
-    def param(m, n):
-        if (m, n) not in reasons:
-            return (m, n)
-        reason, condition = reasons[m, n] if isinstance(reasons[m, n], tuple) else (reasons[m, n], True)
-        return pytest.param(m, n, marks=pytest.mark.xfail(condition, strict=True, reason=reason))
-    return pytest.mark.parametrize("method,name", [param(m, n) for m in MODELS for n in DATASETS])
+    """Parametrise over MODELS x DATASETS; pairs in ``reasons`` are expected failures with their measured gap."""
+    return pytest.mark.parametrize("method,name", [
+        pytest.param(m, n, marks=pytest.mark.xfail(strict=True, reason=reasons[m, n])) if (m, n) in reasons
+        else (m, n) for m in MODELS for n in DATASETS])
 
 
 def _acc(results, name):
@@ -58,10 +51,7 @@ def test_beats_forward_backward_klt_by_10_points(results, method, name):
     assert a[method][0] >= a["klt_fb"][0] + 10 and a[method][2] >= a["klt_fb"][2] + 10, a
 
 
-@_xfail({
-    ("deep_fast", "sintel_final"): (("measured on OpenCV 4.14 deep_fast 74.89/81.65/86.33 % vs its DIS "
-                                     "71.87/81.51/86.33 % at 1/2/3 px (level at 3 px)"), OPENCV4),
-})
+@_xfail({})
 def test_beats_dis(results, method, name):
     a = _acc(results, name)
     assert all(d > s for d, s in zip(a[method], a["dis"])), a

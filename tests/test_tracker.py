@@ -315,6 +315,34 @@ def test_nearest_points_put_each_point_first_then_the_others_nearest_first():
     np.testing.assert_array_equal(pooled._nearest(p, np.array([0, 2]), 3), [[0, 4], [2, 0]])
 
 
+def test_weak_matches_need_their_trusted_neighbours_agreement():
+    tracker = DeepTracker()
+    p = np.array([[10, 10], [12, 10], [10, 12], [12, 12], [11, 11], [11, 13], [13, 11]], np.float64)
+    est = p + [3.0, 0.0]  # all move by (3, 0) ...
+    est[4] += [4.5, 0.0]  # ... but a weak one that went 4.5 px further: doubted
+    est[5] += [-3.5, 2.0]  # a weak one within 4 px of its neighbours: kept
+    est[6] += [9.0, 9.0]  # a trusted one that went far: trusted points are not checked
+    sc = np.array([0.9, 0.9, 0.9, 0.9, 0.6, 0.6, 0.9], np.float32)
+    on_border, eig = np.zeros(len(p), bool), np.ones(len(p))
+    found = np.ones(len(p), bool)
+    doubted = tracker._doubted(p, est, sc, on_border, eig, found, 1e-4)
+    np.testing.assert_array_equal(doubted, [False, False, False, False, True, False, False])
+    assert not tracker._doubted(p, est, sc, on_border, eig, found & (np.arange(7) != 4), 1e-4).any()  # found only
+    assert not DeepTracker(weak_check=0.0)._doubted(p, est, sc, on_border, eig, found, 1e-4).any()
+
+
+def test_weak_check_only_withdraws_status(pair, points):
+    """Off or on, the points go to the same places where they are found; on, some weak ones lose their
+    status but stay where they went."""
+    img, nxt, pts, _ = _zoomed(0.75, 120, 160)
+    on = DeepTracker().track(img, nxt, pts, max_level=3)
+    off = DeepTracker(weak_check=0.0).track(img, nxt, pts, max_level=3)
+    assert not (on.found & ~off.found).any()
+    np.testing.assert_array_equal(on.points[on.found], off.points[on.found])
+    lost = off.found & ~on.found
+    np.testing.assert_array_equal(on.points[lost], off.points[lost])
+
+
 def test_the_fallback_leaves_kept_points_where_they_are(pair, points):
     tracker = DeepTracker()
     p = points.astype(np.float64)
@@ -432,6 +460,7 @@ def test_cuda_matches_cpu(pair, points, precision):
     ({"scale_votes": 257}, "option scale_votes: expected an int >= 0 and <= 256"),
     ({"scale_margin": -1.0}, "option scale_margin: expected a finite float >= 0"),
     ({"trust_threshold": float("inf")}, "option trust_threshold: expected a finite float >= 0"),
+    ({"weak_check": -1.0}, "option weak_check: expected a finite float >= 0"),
 ])
 def test_constructor_checks(kwargs, match):
     with pytest.raises(InputError, match=match):
