@@ -252,7 +252,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
         window, its tracking score at least 0.5 (the tracker's ``score_threshold``), its patch textured
         as cv2's ``minEigThreshold`` rule asks, and tracked back from its new position it returns within
-        1 px: the tracker's ``fb_check``), else 0. A point scoring under 0.75 is searched again with
+        1 px: the tracker's ``fb_check``; scoring under 0.75, it must also have moved within 4 px of its
+        trusted neighbours: ``weak_check``), else 0. A point scoring under 0.75 is searched again with
         frame t resized; where that match is turned down, the point has status 0 whatever its score.
     err : ndarray
         ``(N, 1)`` float32: ``1 - score`` in [0, 1] (0 for points that were not tracked at all).

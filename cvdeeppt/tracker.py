@@ -480,8 +480,10 @@ class DeepTracker:
         outside the image are returned unchanged with ``found`` False. ``found`` is True where the
         result lies in the image, the score map's peak is not on the window's border, the score
         reaches ``score_threshold``, the point's ``win_size`` patch has texture (cv2's
-        minimum-eigenvalue measure, returned in ``min_eig``, at least ``min_eig_threshold``) and
-        (``fb_check``) tracking back from the result returns within ``fb_check`` px of the point.
+        minimum-eigenvalue measure, returned in ``min_eig``, at least ``min_eig_threshold``),
+        (``fb_check``) tracking back from the result returns within ``fb_check`` px of the point and
+        (``weak_check``), for a score under ``trust_threshold``, its motion agrees with its trusted
+        neighbours'.
         ``win_size``, ``criteria`` and ``min_eig_threshold`` also drive the final Lucas-Kanade
         refinement (seeded by the deep estimate, see :data:`DEFAULTS`). With ``scales``, points under
         ``trust_threshold`` are searched again with frame t resized; such a match stands only where the

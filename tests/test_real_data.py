@@ -41,10 +41,10 @@ def _acc(results, name):
 
 
 @_xfail({
-    ("deep", "sintel_clean"): "measured deep 78.2/83.8 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep", "sintel_clean"): "measured deep 78.3/83.9 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
     ("deep", "sintel_final"): "measured deep 75.6/87.1 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep_fast", "sintel_clean"): "measured deep_fast 76.2/80.7 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep_fast", "sintel_final"): "measured deep_fast 74.9/86.3 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_fast", "sintel_clean"): "measured deep_fast 76.1/80.6 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_fast", "sintel_final"): "measured deep_fast 74.9/86.4 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, method, name):
     a = _acc(results, name)
