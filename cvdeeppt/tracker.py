@@ -489,11 +489,11 @@ class DeepTracker:
         ``trust_threshold`` are searched again with frame t resized; such a match stands only where the
         point is then found and its score reaches ``scale_threshold``, or where its region votes for
         the factor (``scale_votes``; its peak off the window border); elsewhere the point goes back to
-        its own match, not found whatever its score. With ``fallback`` (and ``neighbours`` > 0), points not found whose
-        score is under ``trust_threshold`` get the median motion of their ``neighbours`` nearest found
-        points where those agree within ``fallback_spread`` (refined by Lucas-Kanade where it agrees)
-        and keep ``found`` False. ``min_eigenvalues`` is
-        accepted for callers that ask for ``min_eig``; it is always computed. Bad arguments raise
+        its own match, not found whatever its score. With ``fallback`` (and ``neighbours`` > 0), points
+        not found whose score is under ``trust_threshold`` get the median motion of their
+        ``neighbours`` nearest found points where those agree within ``fallback_spread`` (refined by
+        Lucas-Kanade where it agrees) and keep ``found`` False. ``min_eigenvalues`` is accepted for
+        callers that ask for ``min_eig``; it is always computed. Bad arguments raise
         :class:`~cvdeeppt.InputError`.
         """
         max_level, win_size, criteria, min_eig_threshold = self._check_track(
