@@ -247,7 +247,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         not finite. A point not found whose own match scored under 0.75 (the tracker's
         ``trust_threshold``) is placed by the median motion of its 8 nearest found points where those
         agree within 4 px, refined by Lucas-Kanade where that agrees (the tracker's ``fallback``): a
-        best guess, still with status 0.
+        best guess, still with status 0. (A region's match with frame t resized, and a point the
+        ``weak_check`` withdrew, stay where they went.)
     status : ndarray
         ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
         window, its tracking score at least 0.5 (the tracker's ``score_threshold``), its patch textured

@@ -35,7 +35,8 @@ DEFAULTS = {
     "fb_check": 1.0,          # > 0: status 0 unless tracking back from the result returns within this (px)
     "weak_check": 4.0,        # > 0: a found point scoring under trust_threshold keeps status 1 only where its
                               # motion is within this (px, larger coordinate) of the median motion of its
-                              # `neighbours` nearest trusted points (it stays where it went; 0: off)
+                              # `neighbours` nearest trusted points (it stays where it went; 0, neighbours 0
+                              # or no other trusted point: off; resized matches are not checked)
     "level_step": 2,          # coarse-to-fine searches every this many levels from the top down, then
                               # level 0 (3, 1, 0 for maxLevel 3); 1: every level
     "keep_initial": False,    # also search around the initial guess at every level below the top
@@ -43,7 +44,8 @@ DEFAULTS = {
     "neighbours": 8,          # > 0: also search, at level 0, around the median motion of this many nearest
                               # other points whose first match is trusted (0: off)
     "fallback": True,         # a point left not found (status 0) with a score under trust_threshold is placed
-                              # by the median motion of its `neighbours` nearest found points (refined by LK)
+                              # by the median motion of its `neighbours` nearest found points (refined by LK);
+                              # not a region's resized match nor a point weak_check withdrew: those stay
     "fallback_spread": 4.0,   # ... only where those neighbours agree: the median of their flows' distances
                               # (larger coordinate) from their median flow is at most this (px)
     "neighbour_pool": 4096,   # at most this many points (evenly subsampled) serve as neighbours (trusted ones,
@@ -492,7 +494,8 @@ class DeepTracker:
         its own match, not found whatever its score. With ``fallback`` (and ``neighbours`` > 0), points
         not found whose score is under ``trust_threshold`` get the median motion of their
         ``neighbours`` nearest found points where those agree within ``fallback_spread`` (refined by
-        Lucas-Kanade where it agrees) and keep ``found`` False. ``min_eigenvalues`` is accepted for
+        Lucas-Kanade where it agrees) and keep ``found`` False (a region's resized match and a point
+        ``weak_check`` withdrew stay where they went). ``min_eigenvalues`` is accepted for
         callers that ask for ``min_eig``; it is always computed. Bad arguments raise
         :class:`~cvdeeppt.InputError`.
         """
@@ -597,7 +600,7 @@ class DeepTracker:
     def _doubted(self, p, est, sc, on_border, eig, found, min_eig_threshold) -> np.ndarray:
         """Found points (bool per point) scoring under ``trust_threshold`` whose motion is more than
         ``weak_check`` px (larger coordinate) from the median motion of their ``neighbours`` nearest
-        trusted points (none where either option is 0 or no other point is trusted)."""
+        trusted points (none where either option is 0 or no trusted point is its neighbour)."""
         doubted = np.zeros(len(p), bool)
         weak = np.flatnonzero(found & (sc < self.options["trust_threshold"]))
         if self.options["weak_check"] <= 0 or self.options["neighbours"] < 1 or len(weak) == 0:

@@ -333,13 +333,14 @@ def test_weak_matches_need_their_trusted_neighbours_agreement():
 
 def test_weak_check_only_withdraws_status(pair, points):
     """Off or on, the points go to the same places where they are found; on, some weak ones lose their
-    status but stay where they went."""
-    img, nxt, pts, _ = _zoomed(0.75, 120, 160)
-    on = DeepTracker().track(img, nxt, pts, max_level=3)
-    off = DeepTracker(weak_check=0.0).track(img, nxt, pts, max_level=3)
+    status but stay where they went (a high trust_threshold and a tight check, so that some do)."""
+    kw = dict(trust_threshold=0.95)
+    on = DeepTracker(weak_check=0.1, **kw).track(pair[0], pair[1], points, max_level=1)
+    off = DeepTracker(weak_check=0.0, **kw).track(pair[0], pair[1], points, max_level=1)
     assert not (on.found & ~off.found).any()
     np.testing.assert_array_equal(on.points[on.found], off.points[on.found])
     lost = off.found & ~on.found
+    assert lost.sum() > 10
     np.testing.assert_array_equal(on.points[lost], off.points[lost])
 
 
