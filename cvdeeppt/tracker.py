@@ -691,9 +691,9 @@ class DeepTracker:
         start = self._levels(top)[-2] if top > 0 else 0
         e2, s2, b2 = self._deep_any(prev_gray, next_gray, p[rows], est[rows] - p[rows], start, win_size, criteria,
                                     keep_initial=False, scale=rf)
+        trusted = self._reliable(sc, on_border, eig, min_eig_threshold)
         if self.options["neighbours"] > 0:
             # per factor, the neighbours are the points trusted at scale 1 and those trusted at that factor
-            trusted = self._reliable(sc, on_border, eig, min_eig_threshold)
             rel = self._reliable(s2, b2, eig[rows], min_eig_threshold)
             subs, nbrs = [], []
             for i in range(len(fs)):
@@ -714,7 +714,7 @@ class DeepTracker:
         if self.options["scale_votes"] > 0:
             # reliable matches per factor (row 0: unscaled, every point; then each factor, its low points)
             reliable = np.zeros((len(fs) + 1, len(p)), bool)
-            reliable[0] = self._reliable(sc, on_border, eig, min_eig_threshold)
+            reliable[0] = trusted
             reliable[1:, low] = self._reliable(s2, b2, eig[rows], min_eig_threshold).reshape(len(fs), m)
             near = self._nearest(p, low, self.options["scale_votes"])
             votes = np.stack([r[near].sum(1) for r in reliable]).astype(np.float64)  # (1 + factors, m)
@@ -733,23 +733,29 @@ class DeepTracker:
     def _nearest(self, p: np.ndarray, at: np.ndarray, k: int) -> np.ndarray:
         """Indices ``(len(at), k')`` of each point of index ``at`` (first) and its ``k' - 1`` nearest other
         points, ``k' = 1 + min(k - 1, candidates - 1)``, among at most ``neighbour_pool`` candidates
-        (evenly subsampled); distances in blocks, so memory stays linear in the number of points."""
-        pool = np.arange(len(p))
+        (evenly subsampled)."""
+        return np.concatenate([np.asarray(at)[:, None], self._others(p, np.arange(len(p)), at, k - 1)], 1)
+
+    def _others(self, p: np.ndarray, pool: np.ndarray, at: np.ndarray, k: int) -> np.ndarray:
+        """Indices ``(len(at), k')`` into ``p`` of the ``k' = min(k, candidates - 1)`` (0 if negative)
+        points of ``pool`` nearest each point of index ``at``, itself excluded, nearest first; at most
+        ``neighbour_pool`` candidates (``pool`` evenly subsampled), distances in blocks, so memory stays
+        linear in the number of points."""
         cap = self.options["neighbour_pool"]
         if len(pool) > cap:
             pool = pool[np.linspace(0, len(pool) - 1, cap).round().astype(np.int64)]
-        others = min(k - 1, len(pool) - 1)  # the point itself may be a candidate: one fewer for sure
-        out = np.empty((len(at), 1 + max(others, 0)), np.int64)
-        out[:, 0] = at
-        if others < 1:
+        at = np.asarray(at)
+        k = max(min(k, len(pool) - 1), 0)  # the point itself may be a candidate: one fewer for sure
+        out = np.empty((len(at), k), np.int64)
+        if k == 0:
             return out
         cand = torch.from_numpy(p[pool])
         rows = max(1, (1 << 22) // len(pool))
         for a in range(0, len(at), rows):
             block = at[a:a + rows]
             d = torch.cdist(torch.from_numpy(p[block]), cand)
-            d.masked_fill_(torch.from_numpy(block[:, None] == pool[None, :]), float("inf"))  # not itself again
-            out[a:a + rows, 1:] = pool[d.topk(others, largest=False).indices.numpy()]
+            d.masked_fill_(torch.from_numpy(block[:, None] == pool[None, :]), float("inf"))  # not its own neighbour
+            out[a:a + rows] = pool[d.topk(k, largest=False).indices.numpy()]
         return out
 
     def _neighbour_flow(self, p: np.ndarray, flow: np.ndarray, trusted: np.ndarray, with_spread: bool = False,
@@ -763,27 +769,15 @@ class DeepTracker:
         difference, px; infinite where fewer than 3 neighbours can agree). ``at``: only for the
         points of these indices (the outputs have their length).
         """
-        pool = np.flatnonzero(trusted)
-        cap = self.options["neighbour_pool"]
-        if len(pool) > cap:
-            pool = pool[np.linspace(0, len(pool) - 1, cap).round().astype(np.int64)]
-        k = min(self.options["neighbours"], len(pool) - 1)
         at = np.arange(len(p)) if at is None else np.asarray(at)
         out, spread = flow[at].copy(), np.full(len(at), np.inf)
-        if k < 1:
+        nn = self._others(p, np.flatnonzero(trusted), at, self.options["neighbours"])
+        if nn.shape[1] < 1:
             return (out, spread) if with_spread else out
-        cand, cand_flow = torch.from_numpy(p[pool]), flow[pool]
-        rows = max(1, (1 << 22) // len(pool))
-        for a in range(0, len(at), rows):
-            block = at[a:a + rows]
-            d = torch.cdist(torch.from_numpy(p[block]), cand)
-            # a point is not its own neighbour
-            own = torch.from_numpy(block[:, None] == pool[None, :])
-            nn = d.masked_fill_(own, float("inf")).topk(k, largest=False).indices.numpy()
-            near = cand_flow[nn]  # (rows, k, 2)
-            out[a:a + rows] = np.median(near, axis=1)
-            if k >= 3:
-                spread[a:a + rows] = np.median(np.abs(near - out[a:a + rows, None]).max(2), axis=1)
+        near = flow[nn]  # (n, k, 2)
+        out = np.median(near, axis=1)
+        if nn.shape[1] >= 3:
+            spread = np.median(np.abs(near - out[:, None]).max(2), axis=1)
         return (out, spread) if with_spread else out
 
     def _deep_any(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None, keep_initial=True,
