@@ -23,7 +23,7 @@ klt_fb
 deep_fast
     ``deep`` with the lighter packaged model (``model="deeppt_fast"``: a 16-channel tower with
     32-d features, trained by the same program on the same data); ``--weights`` does not change it.
-deep_raw, deep_init, deep_own, deep_noscale, deep_novote
+deep_raw, deep_init, deep_own, deep_noscale, deep_novote, deep_mixed
     Variants of ``deep`` with one part changed (through :class:`cvdeeppt.DeepTracker`, the same
     weights): ``deep_raw``
     without the final Lucas-Kanade refinement (the score map's quadratic peak fit only);
@@ -31,7 +31,9 @@ deep_raw, deep_init, deep_own, deep_noscale, deep_novote
     (``keep_initial=True``, off by default);
     ``deep_own`` without the fallback (status-0 points stay where their own match went);
     ``deep_noscale`` without the search with resized features (``scales=()``);
-    ``deep_novote`` with it but without the regions' votes for a factor (``scale_votes=0``).
+    ``deep_novote`` with it but without the regions' votes for a factor (``scale_votes=0``);
+    ``deep_mixed`` in ``precision="mixed"`` (the fp32 tower and matching, feature maps kept in fp16:
+    what ``deep`` runs on CPUs without native bf16).
     Not run unless asked for with ``--methods``.
 dis
     ``cv2.DISOpticalFlow`` (preset MEDIUM) dense flow on the gray images, sampled bilinearly at the
@@ -60,8 +62,8 @@ LK_PARAMS = dict(
 )
 
 #: Method names in the order they are run and reported.
-METHOD_NAMES = ("deep", "deep_fast", "deep_raw", "deep_init", "deep_own", "deep_noscale", "deep_novote", "klt",
-                "klt_fb", "dis")
+METHOD_NAMES = ("deep", "deep_fast", "deep_raw", "deep_init", "deep_own", "deep_noscale", "deep_novote",
+                "deep_mixed", "klt", "klt_fb", "dis")
 #: What runs when ``--methods`` is not given.
 DEFAULT_METHODS = ("deep", "deep_fast", "klt", "klt_fb", "dis")
 
@@ -178,7 +180,8 @@ def _call_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray, model) -> Re
 
 
 _ABLATIONS = {"deep_raw": dict(refine=False), "deep_init": dict(keep_initial=True), "deep_own": dict(fallback=False),
-              "deep_noscale": dict(scales=()), "deep_novote": dict(scale_votes=0)}
+              "deep_noscale": dict(scales=()), "deep_novote": dict(scale_votes=0),
+              "deep_mixed": dict(precision="mixed")}
 _ABLATION_TRACKERS: Dict[str, object] = {}
 # the weights of deep and its variants: the packaged ones, or a file given to set_deep_weights
 _DEEP_MODEL: Dict[str, object] = {"model": "deeppt", "path": None, "sha256": None}

@@ -49,7 +49,8 @@ HEADLINE = ((1242, 375), 1000)
 MEMORY_CASE = ((1920, 1080), 10000)
 MEMORY_TARGET_MB = 1500
 DETECT_CORNERS = 1000
-MEMORY_RUNS = (("deeppt", "auto"), ("deeppt", "fp32"), ("deeppt_fast", "auto"))  # (model, precision)
+# (model, precision); "mixed" is what "auto" gives on CPUs without native bf16
+MEMORY_RUNS = (("deeppt", "auto"), ("deeppt", "mixed"), ("deeppt", "fp32"), ("deeppt_fast", "auto"))
 TARGETS = {"video": 3.0, "cold": 6.0}  # issue 5: at most this many times KLT-FB
 METHODS = ("deep", "deep_fast", "klt_fb", "dis")
 DEEP_MODELS = {"deep": "deeppt", **PACKAGED_MODELS}  # method -> packaged model
@@ -122,6 +123,13 @@ def _time_sequence(methods: Dict[str, Callable], frames, pts, bar, cold: bool) -
     return {m: float(np.median(t)) for m, t in times.items()}
 
 
+def _dtypes(tracker) -> str:
+    """The tracker's compute dtype, and its feature maps' where they differ (``"float32, maps float16"``)."""
+    name = str(tracker.dtype).replace("torch.", "")
+    store = str(tracker.store_dtype).replace("torch.", "")
+    return name if store == name else f"{name}, maps {store}"
+
+
 def _profile(frames, pts, runs) -> Dict[str, Dict[str, float]]:
     """Seconds of Deep-PT's stages on the first pair (cold), per ``(model, precision)`` of ``runs``."""
     from cvdeeppt import DeepTracker
@@ -134,7 +142,7 @@ def _profile(frames, pts, runs) -> Dict[str, Dict[str, float]]:
         tr = DeepTracker(model, precision=prec)
         tr.track(a, b, p[:16], **kw)  # one-off set-up
         tr.clear_cache()
-        row = {"dtype": str(tr.dtype).replace("torch.", "")}
+        row = {"dtype": _dtypes(tr)}
         levels = range(tr.max_level(a.shape, LK_PARAMS["maxLevel"]) + 1)
         for name, img in (("tower_prev", a), ("tower_next", b)):
             t0 = time.perf_counter()
@@ -239,7 +247,7 @@ def _memory_child(size, n: int, model: str, precision: str) -> None:
     seconds = time.perf_counter() - t0
     peak = _peak_rss_mb()
     print(json.dumps({"baseline_mb": before, "peak_mb": peak, "seconds": seconds,
-                      "dtype": str(tracker.dtype).replace("torch.", "")}))
+                      "dtype": _dtypes(tracker)}))
 
 
 def _memory(size, n: int, model: str, precision: str) -> Dict[str, float]:

@@ -72,7 +72,9 @@ DEFAULTS = {
                                # is at most this under its logit at the deep estimate (1e9: no such check;
                                # not applied to the scale search's matches, refined on the resized frame)
     "dense_pixels": 1 << 15,  # levels up to this many pixels are correlated densely with all points
-    "precision": "auto",      # "fp32", "bf16", or "auto": bf16 where the device computes it natively
+    "precision": "auto",      # "fp32", "bf16", "mixed" (fp32 tower and matching, feature maps kept in fp16:
+                              # half the memory), or "auto": bf16 where the device computes it natively,
+                              # else mixed
     "point_chunk": 4096,      # points carried through the pyramid together (bounds memory)
     "feature_budget_mb": 2048.0,  # pairs whose feature pyramids exceed this are tracked in blocks on crops
     "chunk": 128,             # points per window gather (small enough to stay in cache: fastest)
@@ -130,6 +132,7 @@ def _check_gray(name: str, img) -> None:
         raise InputError(f"{name}: expected a non-empty (H, W) uint8 grey image, got {_describe(img)}")
 
 
+PRECISIONS = ("auto", "fp32", "bf16", "mixed")  # values of the precision option
 _ZERO_OK = ("dense_pixels", "neighbours", "scale_votes")  # int options for which 0 is allowed
 _MAXIMA = {"scale_votes": 256}  # int options with an upper bound (memory: a row of indices per point)
 
@@ -155,7 +158,7 @@ def _check_options(options: dict) -> None:
         if isinstance(default, bool):
             ok = isinstance(value, (bool, np.bool_))
         elif isinstance(default, str):
-            ok = value in ("auto", "fp32", "bf16")
+            ok = value in PRECISIONS
         elif isinstance(default, int):
             ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)) \
                 and (0 if key in _ZERO_OK else 1) <= value <= _MAXIMA.get(key, value)
@@ -163,7 +166,8 @@ def _check_options(options: dict) -> None:
             ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)) \
                 and bool(np.isfinite(value)) and value >= 0
         if not ok:
-            kind = {bool: "a bool", str: "'auto', 'fp32' or 'bf16'", int: "an int >= 1"}.get(
+            kind = {bool: "a bool", str: ", ".join(map(repr, PRECISIONS[:-1])) + f" or {PRECISIONS[-1]!r}",
+                    int: "an int >= 1"}.get(
                 type(default), "a finite float >= 0")
             if key in _ZERO_OK:
                 kind = "an int >= 0"
@@ -172,13 +176,16 @@ def _check_options(options: dict) -> None:
             raise InputError(f"DeepTracker: option {key}: expected {kind}, got {_describe(value)}")
 
 
-def _resolve_precision(precision: str, device: torch.device) -> torch.dtype:
+def _resolve_precision(precision: str, device: torch.device) -> tuple[torch.dtype, torch.dtype]:
+    """``(compute, store)`` dtypes: the tower's and the matching's, and the kept feature maps'."""
     if precision == "fp32":
-        return torch.float32
+        return torch.float32, torch.float32
     if precision == "bf16":
-        return torch.bfloat16
+        return torch.bfloat16, torch.bfloat16
+    if precision == "mixed":
+        return torch.float32, torch.float16
     if precision != "auto":
-        raise ValueError(f"DeepTracker: precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
+        raise ValueError(f"DeepTracker: precision must be 'auto', 'fp32', 'bf16' or 'mixed', got {precision!r}")
     if device.type == "cuda":
         native = torch.cuda.is_bf16_supported()
     else:
@@ -187,7 +194,7 @@ def _resolve_precision(precision: str, device: torch.device) -> torch.dtype:
                 bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
         except (AttributeError, RuntimeError):  # a torch build without the oneDNN query
             native = False
-    return torch.bfloat16 if native else torch.float32
+    return (torch.bfloat16, torch.bfloat16) if native else (torch.float32, torch.float16)
 
 
 class _Tower:
@@ -292,7 +299,8 @@ class DeepTracker:
         net = load_pretrained(model) if isinstance(model, str) else model
         net = net.eval()
         self.net: DeepPT = net.to(self.device)
-        self.dtype = _resolve_precision(self.options["precision"], self.device)
+        # the tower's and the matching's dtype, and the kept feature maps' (half the memory in "mixed")
+        self.dtype, self.store_dtype = _resolve_precision(self.options["precision"], self.device)
         self.tower = _Tower(net.tower, self.device, self.dtype)
         self._cache: OrderedDict[str, _Pyramid] = OrderedDict()
         self._cache_lock = threading.Lock()
@@ -349,8 +357,8 @@ class DeepTracker:
         rows = max(8, self.options["tile_pixels"] // w)
         if rows >= h:  # one strip: the tower's channels-last output already is the (h, w, C) map
             fmap = self.tower(normalize(padded.to(self.device, torch.float32))[None, None])[0]
-            return fmap.permute(1, 2, 0).contiguous()
-        out = torch.empty((h, w, self.net.config["out_channels"]), device=self.device, dtype=self.dtype)
+            return fmap.permute(1, 2, 0).to(self.store_dtype).contiguous()
+        out = torch.empty((h, w, self.net.config["out_channels"]), device=self.device, dtype=self.store_dtype)
         for r in range(0, h, rows):
             strip = padded[r:r + rows + 2 * HALF_RF].to(self.device, torch.float32)
             out[r:r + rows] = self.tower(normalize(strip)[None, None])[0].permute(1, 2, 0)
@@ -369,7 +377,7 @@ class DeepTracker:
             qi = pix.astype(np.int64)
             patches.append(windows[qi[:, 1], qi[:, 0]])
         patches = np.concatenate(patches)
-        out = torch.empty((len(patches), self.net.config["out_channels"]), device=self.device, dtype=self.dtype)
+        out = torch.empty((len(patches), self.net.config["out_channels"]), device=self.device, dtype=self.store_dtype)
         step = 1024  # patches per tower call (bounds the activations' memory)
         for a in range(0, len(patches), step):
             batch = torch.from_numpy(patches[a:a + step]).to(self.device, torch.float32)
@@ -388,18 +396,19 @@ class DeepTracker:
     # -- tracking --------------------------------------------------------------------------------
     @torch.inference_mode()
     def _match(self, prev_map, next_map, query, centre, border: bool):
-        """Logits ``(n, 37 * 37)`` (the maps' dtype) of integer query pixels against windows around
+        """Logits ``(n, 37 * 37)`` (the compute dtype) of integer query pixels against windows around
         integer centres. ``border``: some window reaches off the map; its positions there hold the
         value at the nearest pixel on it (:meth:`_search` masks them). Without it, every window must
         lie on the map.
 
         Windows are not materialised as ``(n, C, 37, 37)``: small maps are correlated densely with
-        every query, large ones gathered row-major from the channels-last map.
+        every query, large ones gathered row-major from the channels-last map (and, where the maps are
+        kept in another dtype, converted after the gather).
         """
         h, w, c = next_map.shape
         q = torch.from_numpy(query).to(self.device)
         ctr = torch.from_numpy(centre).to(self.device)
-        vec = prev_map[q[:, 1], q[:, 0]]  # (n, C)
+        vec = prev_map[q[:, 1], q[:, 0]].to(self.dtype)  # (n, C)
         offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
         flat = next_map.view(h * w, c)
         dense = h * w <= self.options["dense_pixels"]
@@ -409,7 +418,7 @@ class DeepTracker:
         elif dense:  # every window on the map: the centre's index plus fixed offsets
             idx = (ctr[:, 1] * w + ctr[:, 0])[:, None] + (offsets[:, None] * w + offsets[None, :]).flatten()
         if dense:
-            return (vec @ flat.T).gather(1, idx)
+            return (vec @ flat.to(self.dtype).T).gather(1, idx)
         windows = self._window_buffer(len(q), c, next_map.dtype)  # (n * 37, 37 * C)
         if border:
             torch.index_select(flat, 0, idx.flatten(), out=windows.view(-1, c))
@@ -417,15 +426,17 @@ class DeepTracker:
             runs = flat.as_strided((h * w - 2 * RADIUS, WINDOW * c), (c, 1))
             torch.index_select(runs, 0, ((ctr[:, 1, None] + offsets) * w + ctr[:, 0, None] - RADIUS).flatten(),
                                out=windows)
+        if windows.dtype != self.dtype:  # maps kept in fp16 ("mixed"): matched in the compute dtype
+            windows = self._window_buffer(len(q), c, self.dtype, "converted").copy_(windows)
         return torch.bmm(windows.view(len(q), WINDOW * WINDOW, c), vec[:, :, None])[:, :, 0]
 
-    def _window_buffer(self, n: int, c: int, dtype: torch.dtype) -> torch.Tensor:
-        """This thread's scratch block for ``n`` gathered windows ``(n * 37, 37 * c)``, reused between
-        chunks and calls (a fresh block per chunk costs page faults)."""
-        buf = getattr(self._scratch, "windows", None)
+    def _window_buffer(self, n: int, c: int, dtype: torch.dtype, name: str = "windows") -> torch.Tensor:
+        """This thread's scratch block ``name`` for ``n`` gathered windows ``(n * 37, 37 * c)``, reused
+        between chunks and calls (a fresh block per chunk costs page faults)."""
+        buf = getattr(self._scratch, name, None)
         if buf is None or buf.dtype != dtype or buf.device != self.device or buf.numel() < n * WINDOW * WINDOW * c:
             buf = torch.empty(max(n, self.options["chunk"]) * WINDOW * WINDOW * c, dtype=dtype, device=self.device)
-            self._scratch.windows = buf
+            setattr(self._scratch, name, buf)
         return buf[:n * WINDOW * WINDOW * c].view(n * WINDOW, WINDOW * c)
 
     @torch.inference_mode()
@@ -643,7 +654,7 @@ class DeepTracker:
 
     def _pair_bytes(self, h: int, w: int) -> int:
         """Bytes of the feature pyramids of two ``h x w`` images (the coarser levels add a third)."""
-        return int(2 * h * w * 4 / 3 * self.net.config["out_channels"] * self.dtype.itemsize)
+        return int(2 * h * w * 4 / 3 * self.net.config["out_channels"] * self.store_dtype.itemsize)
 
     def _reliable(self, sc, on_border, eig, min_eig_threshold, threshold=None) -> np.ndarray:
         """Peak off the window border, texture at its threshold and the score at ``threshold`` (default

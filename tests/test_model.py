@@ -40,15 +40,17 @@ def test_dense_features_equal_patch_features_on_interior_points():
     m = _model()
     img = textured_image(80, 96)
     dense = {p: DeepTracker(m, precision=p).features(DeepTracker(m, precision=p).pyramid(img), 0)
-             for p in ("fp32", "bf16")}
+             for p in ("fp32", "bf16", "mixed")}
     for x, y in [(20, 30), (50, 40), (75, 60)]:
         patch = torch.from_numpy(img[y - 9:y + 10, x - 9:x + 10]).float()[None, None]
         with torch.no_grad():
             vec = m.tower(normalize(patch))[0, :, 0, 0]
         assert dense["fp32"].dtype == torch.float32 and dense["bf16"].dtype == torch.bfloat16
         assert torch.allclose(dense["fp32"][y, x], vec, atol=1e-3)
-        # bf16 keeps about 3 significant digits per layer
+        # bf16 keeps about 3 significant digits per layer; "mixed" rounds fp32's output to fp16
         assert (dense["bf16"][y, x].float() - vec).norm() < 0.03 * vec.norm()
+        assert dense["mixed"].dtype == torch.float16
+        assert torch.allclose(dense["mixed"][y, x].float(), vec, atol=1e-3, rtol=1e-3)
 
 
 def test_gather_windows_and_correlate():

@@ -18,7 +18,7 @@ from cvdeeppt import calcOpticalFlowDeep, goodFeaturesToTrackDeep
 @pytest.fixture(scope="module")
 def results(shared_data):
     datasets = [read_kitti(shared_data / "kitti2015")] + read_sintel(shared_data / "sintel")
-    methods, unavailable = load_methods(["deep", "deep_fast", "klt_fb", "dis"])
+    methods, unavailable = load_methods(MODELS + ["klt_fb", "dis"])
     assert not unavailable, unavailable
     out, failed = evaluate(datasets, methods, points=1000, seed=0, progress=False)
     assert not failed, failed
@@ -26,7 +26,8 @@ def results(shared_data):
 
 
 DATASETS = ["kitti2015_occ", "sintel_clean", "sintel_final"]
-MODELS = ["deep", "deep_fast"]  # model="deeppt" and model="deeppt_fast"
+# model="deeppt", model="deeppt_fast", and deeppt in precision="mixed" (what CPUs without native bf16 run)
+MODELS = ["deep", "deep_fast", "deep_mixed"]
 
 
 def _xfail(reasons):
@@ -45,6 +46,10 @@ def _acc(results, name):
     ("deep", "sintel_final"): "measured deep 75.6/87.1 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
     ("deep_fast", "sintel_clean"): "measured deep_fast 76.1/80.6 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
     ("deep_fast", "sintel_final"): "measured deep_fast 74.9/86.4 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_mixed", "sintel_clean"):
+        "measured deep_mixed 78.3/83.8 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_mixed", "sintel_final"):
+        "measured deep_mixed 75.6/87.2 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, method, name):
     a = _acc(results, name)

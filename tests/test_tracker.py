@@ -427,6 +427,23 @@ def test_strip_wise_detection_equals_whole_image():
     np.testing.assert_allclose(out, ref, atol=1e-5)
 
 
+def test_mixed_precision_tracks_as_fp32_with_half_the_feature_memory(pair, points):
+    """"mixed" (what "auto" gives where bf16 is not native): the fp32 tower and matching, the maps
+    kept in fp16: positions within 0.01 px of fp32's for 99 % of the points, status equal for 99 %."""
+    fp32, mixed = DeepTracker(precision="fp32"), DeepTracker(precision="mixed")
+    ref, out = _track(fp32, pair, points), _track(mixed, pair, points)
+    assert np.quantile(np.abs(out.points - ref.points).max(1), 0.99) <= 0.01
+    assert (out.found == ref.found).mean() >= 0.99
+    assert mixed.features(mixed.pyramid(pair[0]), 0).dtype == torch.float16
+    assert fp32._pair_bytes(1000, 1000) == 2 * mixed._pair_bytes(1000, 1000)  # the blocks' budget counts fp16
+
+
+def test_auto_precision_is_bf16_where_native_else_mixed():
+    tracker = DeepTracker()
+    assert (tracker.dtype, tracker.store_dtype) in ((torch.bfloat16, torch.bfloat16), (torch.float32, torch.float16))
+    assert tracker.dtype == DeepTracker(precision="bf16" if tracker.dtype == torch.bfloat16 else "mixed").dtype
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 @pytest.mark.parametrize("precision", ["fp32", "auto"])
 def test_cuda_matches_cpu(pair, points, precision):
@@ -447,7 +464,7 @@ def test_cuda_matches_cpu(pair, points, precision):
     ({"score_threshold": "high"}, "option score_threshold: expected a finite float"),
     ({"fb_check": float("nan")}, "option fb_check: expected a finite float"),
     ({"refine": 1}, "option refine: expected a bool"),
-    ({"precision": "fp16"}, "option precision: expected 'auto', 'fp32' or 'bf16'"),
+    ({"precision": "fp16"}, "option precision: expected 'auto', 'fp32', 'bf16' or 'mixed'"),
     ({"neighbours": -1}, "option neighbours: expected an int >= 0"),
     ({"neighbour_pool": 0}, "option neighbour_pool: expected an int >= 1"),
     ({"scales": 0.8}, "option scales: expected a tuple of factors in"),
