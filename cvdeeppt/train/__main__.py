@@ -41,6 +41,8 @@ def main(argv=None) -> None:
                    help="share of synthetic pairs with strong geometry, often dark or motion-blurred")
     p.add_argument("--leaves", type=int, default=d.leaves,
                    help="dead-leaves base images (shapes filled with patches of the others) to add")
+    p.add_argument("--blur-share", type=float, default=d.blur_share,
+                   help="share of synthetic pairs smeared along their motion, often defocused or hazy")
     args = p.parse_args(argv)
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                          if hasattr(args, f.name)})

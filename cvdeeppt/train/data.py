@@ -252,6 +252,26 @@ def _motion_blur(img: np.ndarray, length: float, angle_deg: float) -> np.ndarray
     return cv2.filter2D(img, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT_101)
 
 
+def _motion_smear(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.ndarray, bq: np.ndarray):
+    """Both frames blurred along the pair's motion at the crop centre (``bq``: the truth map), by 30 to
+    100 % of its length (2 to 16 px; a random direction where it barely moves), each frame's length and
+    angle jittered; then, each with probability 0.3, the same defocus and a haze of jittered strength."""
+    c = bq.shape[0] // 2
+    flow = bq[c, c] - c
+    speed = float(np.hypot(*flow))
+    angle = np.degrees(np.arctan2(flow[1], flow[0])) if speed >= 2 else rng.uniform(0, 180)
+    length = float(np.clip(speed * rng.uniform(0.3, 1.0), 2, 16)) if speed >= 2 else rng.uniform(2, 8)
+    out = [_motion_blur(f, length * np.exp(rng.normal(0, 0.15)), angle + rng.normal(0, 8))
+           for f in (frame_t, frame_t1)]
+    if rng.random() < 0.3:
+        sigma = rng.uniform(1.0, 2.5)
+        out = [cv2.GaussianBlur(f, (0, 0), sigma) for f in out]
+    if rng.random() < 0.3:
+        level, strength = rng.uniform(90, 200), rng.uniform(0.2, 0.6)
+        out = [f * (1 - s) + level * s for f, s in zip(out, strength * np.exp(rng.normal(0, 0.1, 2)))]
+    return out[0], out[1]
+
+
 def _photometric(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     img = img.astype(np.float32)
     gamma = np.exp(rng.normal(0, 0.2))
@@ -271,8 +291,11 @@ class SyntheticPairs(IterableDataset):
 
     def __init__(self, batch_pairs: int = 12, points: int = 128, size: int = 128, seed: int = 0,
                  start: int = 0, kitti: list | None = None, kitti_share: float = 0.5,
-                 clean: bool = False, strong_share: float = 0.0, leaves: int = 0) -> None:
+                 clean: bool = False, strong_share: float = 0.0, leaves: int = 0, blur_share: float = 0.0) -> None:
         super().__init__()
+        # pairs smeared in both frames along their own motion (a fast camera or object, as in rendered
+        # or real video with a long exposure), some also defocused or seen through haze
+        self.blur_share = blur_share
         self.leaves = leaves  # dead-leaves base images added to the samples and textures
         self.strong_share = strong_share  # pairs with strong geometry, often dark or smeared by motion
         self.clean = clean  # geometry only: no occluders, highlights or photometric change (for tests)
@@ -331,6 +354,8 @@ class SyntheticPairs(IterableDataset):
             length, angle = rng.uniform(4, 16), rng.uniform(0, 180)
             frame_t = _motion_blur(frame_t, length * np.exp(rng.normal(0, 0.15)), angle + rng.normal(0, 8))
             frame_t1 = _motion_blur(frame_t1, length * np.exp(rng.normal(0, 0.15)), angle + rng.normal(0, 8))
+        if self.blur_share > 0 and rng.random() < self.blur_share:  # (no draw at 0: older streams unchanged)
+            frame_t, frame_t1 = _motion_smear(rng, frame_t, frame_t1, bq)
         frame_t, frame_t1 = _photometric(rng, frame_t), _photometric(rng, frame_t1)
         return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t)
 

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from cvdeeppt.model import RADIUS
-from cvdeeppt.train.data import HALF_RF, SyntheticPairs, _motion_blur, base_images, kitti_pairs, read_kitti_flow
+from cvdeeppt.train.data import (HALF_RF, SyntheticPairs, _motion_blur, _motion_smear, base_images, kitti_pairs,
+                                 read_kitti_flow)
 
 pytest.importorskip("skimage")
 
@@ -116,3 +117,29 @@ def test_kitti_reader_decodes_16bit_flow(tmp_path):
 def test_kitti_reader_errors_name_the_folder(tmp_path):
     with pytest.raises(FileNotFoundError, match="kitti-root"):
         kitti_pairs(str(tmp_path))
+
+
+def test_motion_smear_blurs_along_the_pairs_motion():
+    size = 41
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
+    bq = np.stack([xs + 12.0, ys], -1)  # the pair moves 12 px to the right
+    dot = np.zeros((size, size), np.float32)
+    dot[20, 20] = 1.0
+    a, b = _motion_smear(np.random.default_rng(0), dot, dot.copy(), bq)
+    for out in (a, b):
+        line, across = out.sum(0), out.sum(1)  # profiles along x (the motion) and along y
+        assert (line > 0.02).sum() >= 3 and (line > 0.02).sum() > (across > 0.02).sum()
+    assert dot.sum() == 1.0  # the inputs are left alone
+
+
+def test_blur_share_smooths_the_frames_and_leaves_the_default_stream():
+    plain = SyntheticPairs(batch_pairs=8, points=16, seed=2).batch(0)
+    again = SyntheticPairs(batch_pairs=8, points=16, seed=2, blur_share=0.0).batch(0)
+    assert torch.equal(plain.frame_t, again.frame_t) and torch.equal(plain.truth, again.truth)
+    blurred = SyntheticPairs(batch_pairs=8, points=16, seed=2, blur_share=1.0).batch(0)
+
+    def sharpness(frames):
+        dx = (frames[..., 1:] - frames[..., :-1]).abs().mean()
+        return dx + (frames[..., 1:, :] - frames[..., :-1, :]).abs().mean()
+
+    assert sharpness(blurred.frame_t) < 0.8 * sharpness(plain.frame_t)
