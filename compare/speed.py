@@ -9,7 +9,7 @@ frames, so a busy moment slows them all; the ratios are what to read. Both packa
    last call's ``next``: Deep-PT reuses that frame's cached features) and cold (nothing cached),
    with the ratio to KLT-FB and points per second;
 2. where Deep-PT's cold call spends its time, per model and precision (the default ``auto``, and
-   ``fp32`` for ``deeppt``), and where a video-mode call does, by section (tower, window searches,
+   ``mixed`` and ``fp32`` for ``deeppt``), and where a video-mode call does, by section (tower, window searches,
    Lucas-Kanade, neighbour lookups, the scale search's resized query patches, the rest), per model;
 3. detection on new 1242x375 frames (the median over the headline's frames): ``goodFeaturesToTrackDeep``
    (tower and detector head) per model against ``cv2.goodFeaturesToTrack``;
@@ -331,7 +331,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         head = {"video": _time_sequence(methods, frames, pts, bar, cold=False),
                 "cold": _time_sequence(methods, frames[:repeats + 1], pts, bar, cold=True)}
         result["headline"] = {"size": size, "points": n, **head}
-        runs = [("deeppt", "auto"), ("deeppt_fast", "auto")] + ([] if args.quick else [("deeppt", "fp32")])
+        runs = [("deeppt", "auto"), ("deeppt_fast", "auto")] + ([] if args.quick else [("deeppt", "mixed"),
+                                                                                      ("deeppt", "fp32")])
         result["profile"] = _profile(frames, pts, runs)
         result["sections"] = _sections(frames, pts, list(DEEP_MODELS.values()))
         # warm: each model's first detection pays oneDNN's set-up for the detector's shapes

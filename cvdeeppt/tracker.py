@@ -132,7 +132,8 @@ def _check_gray(name: str, img) -> None:
         raise InputError(f"{name}: expected a non-empty (H, W) uint8 grey image, got {_describe(img)}")
 
 
-PRECISIONS = ("auto", "fp32", "bf16", "mixed")  # values of the precision option
+_PRECISIONS = ("auto", "fp32", "bf16", "mixed")  # values of the precision option
+_PRECISION_TEXT = "'auto', 'fp32', 'bf16' or 'mixed'"
 _ZERO_OK = ("dense_pixels", "neighbours", "scale_votes")  # int options for which 0 is allowed
 _MAXIMA = {"scale_votes": 256}  # int options with an upper bound (memory: a row of indices per point)
 
@@ -158,7 +159,7 @@ def _check_options(options: dict) -> None:
         if isinstance(default, bool):
             ok = isinstance(value, (bool, np.bool_))
         elif isinstance(default, str):
-            ok = value in PRECISIONS
+            ok = value in _PRECISIONS
         elif isinstance(default, int):
             ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)) \
                 and (0 if key in _ZERO_OK else 1) <= value <= _MAXIMA.get(key, value)
@@ -166,9 +167,7 @@ def _check_options(options: dict) -> None:
             ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)) \
                 and bool(np.isfinite(value)) and value >= 0
         if not ok:
-            kind = {bool: "a bool", str: ", ".join(map(repr, PRECISIONS[:-1])) + f" or {PRECISIONS[-1]!r}",
-                    int: "an int >= 1"}.get(
-                type(default), "a finite float >= 0")
+            kind = {bool: "a bool", str: _PRECISION_TEXT, int: "an int >= 1"}.get(type(default), "a finite float >= 0")
             if key in _ZERO_OK:
                 kind = "an int >= 0"
             if key in _MAXIMA:
@@ -185,16 +184,28 @@ def _resolve_precision(precision: str, device: torch.device) -> tuple[torch.dtyp
     if precision == "mixed":
         return torch.float32, torch.float16
     if precision != "auto":
-        raise ValueError(f"DeepTracker: precision must be 'auto', 'fp32', 'bf16' or 'mixed', got {precision!r}")
+        raise ValueError(f"DeepTracker: precision must be {_PRECISION_TEXT}, got {precision!r}")
+    return (torch.bfloat16, torch.bfloat16) if _native_bf16(device) else (torch.float32, torch.float16)
+
+
+def _native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bf16 in hardware: a CUDA GPU with bf16 units (not emulation), or a CPU
+    with AVX512-BF16 or AMX under oneDNN (oneDNN's own bf16 check also accepts plain AVX512, emulated)."""
     if device.type == "cuda":
-        native = torch.cuda.is_bf16_supported()
-    else:
+        with torch.cuda.device(device):
+            try:
+                return bool(torch.cuda.is_bf16_supported(including_emulation=False))
+            except TypeError:  # a torch without the argument
+                return bool(torch.cuda.is_bf16_supported())
+    if device.type != "cpu" or not torch.backends.mkldnn.is_available():
+        return False
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # a torch without those queries: oneDNN's
         try:
-            native = device.type == "cpu" and torch.backends.mkldnn.is_available() and \
-                bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-        except (AttributeError, RuntimeError):  # a torch build without the oneDNN query
-            native = False
-    return (torch.bfloat16, torch.bfloat16) if native else (torch.float32, torch.float16)
+            return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):
+            return False
 
 
 class _Tower:
@@ -452,6 +463,8 @@ class DeepTracker:
         c[:, 0] = np.clip(c[:, 0], -RADIUS, lw - 1 + RADIUS)
         c[:, 1] = np.clip(c[:, 1], -RADIUS, lh - 1 + RADIUS)
         chunk = self.options["chunk"]
+        if lh * lw <= self.options["dense_pixels"]:  # correlated densely: converted once, not per chunk
+            next_map = next_map.to(self.dtype)
         qi, ci = q.astype(np.int64), c.astype(np.int64)
         n = len(q)
         logits = torch.empty((n, WINDOW, WINDOW), dtype=torch.float32, device=self.device)

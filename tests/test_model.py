@@ -103,20 +103,25 @@ def test_heads_shapes():
                                m.detector(torch.ones(1, 64)).detach().numpy()[0], rtol=1e-5)
 
 
+@pytest.mark.parametrize("precision", ["fp32", "mixed"])
 @pytest.mark.parametrize("dense_pixels", [0, 1 << 20], ids=["gathered", "dense"])
-def test_tracker_matching_equals_training_correlation(dense_pixels):
-    """Inference scores (channels-last map, gathered or dense) are the training path's numbers."""
-    tracker = DeepTracker(_model(), precision="fp32", dense_pixels=dense_pixels)
+def test_tracker_matching_equals_training_correlation(dense_pixels, precision):
+    """Inference scores (channels-last map, gathered or dense; fp32 maps, or fp16 maps matched in fp32)
+    are the training path's numbers on the same maps."""
+    tracker = DeepTracker(_model(), precision=precision, dense_pixels=dense_pixels)
     g = torch.Generator().manual_seed(1)
     prev_map, next_map = torch.randn(30, 40, 8, generator=g), torch.randn(30, 40, 8, generator=g)
+    if precision == "mixed":  # the maps as the tracker keeps them; the reference on their values
+        prev_map, next_map = prev_map.half(), next_map.half()
+        assert tracker.store_dtype == torch.float16
     query = np.array([[5, 7], [39, 29], [0, 0]])
     centre = np.array([[20, 15], [-18, 3], [45, 35]])  # inside, half outside, mostly outside
     _, logits, peak, at = tracker._search(prev_map, next_map, query, centre.astype(np.float64))
-    win, inside = gather_windows(next_map.permute(2, 0, 1)[None], torch.zeros(3, dtype=torch.long),
+    win, inside = gather_windows(next_map.float().permute(2, 0, 1)[None], torch.zeros(3, dtype=torch.long),
                                  torch.from_numpy(centre))
-    vec = prev_map[torch.from_numpy(query[:, 1]), torch.from_numpy(query[:, 0])]
+    vec = prev_map.float()[torch.from_numpy(query[:, 1]), torch.from_numpy(query[:, 0])]
     ref = correlate(vec, win).masked_fill(~inside, float("-inf"))
-    assert torch.equal(torch.isinf(logits), torch.isinf(ref))
+    assert logits.dtype == torch.float32 and torch.equal(torch.isinf(logits), torch.isinf(ref))
     assert torch.allclose(logits[inside], ref[inside], atol=1e-5)
     assert torch.equal(peak, logits.flatten(1).max(1).values) and torch.equal(at, logits.flatten(1).argmax(1))
 

@@ -434,25 +434,30 @@ def test_mixed_precision_tracks_as_fp32_with_half_the_feature_memory(pair, point
     ref, out = _track(fp32, pair, points), _track(mixed, pair, points)
     assert np.quantile(np.abs(out.points - ref.points).max(1), 0.99) <= 0.01
     assert (out.found == ref.found).mean() >= 0.99
-    assert mixed.features(mixed.pyramid(pair[0]), 0).dtype == torch.float16
+    maps = [t.features(t.pyramid(pair[0]), 0) for t in (fp32, mixed)]
+    assert maps[1].dtype == torch.float16 and maps[0].nbytes == 2 * maps[1].nbytes
     assert fp32._pair_bytes(1000, 1000) == 2 * mixed._pair_bytes(1000, 1000)  # the blocks' budget counts fp16
 
 
-def test_auto_precision_is_bf16_where_native_else_mixed():
+@pytest.mark.parametrize("native", [True, False])
+def test_auto_precision_is_bf16_where_native_else_mixed(monkeypatch, native):
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: native)
+    monkeypatch.setattr(torch.backends.mkldnn, "is_available", lambda: True)
     tracker = DeepTracker()
-    assert (tracker.dtype, tracker.store_dtype) in ((torch.bfloat16, torch.bfloat16), (torch.float32, torch.float16))
-    assert tracker.dtype == DeepTracker(precision="bf16" if tracker.dtype == torch.bfloat16 else "mixed").dtype
+    want = (torch.bfloat16, torch.bfloat16) if native else (torch.float32, torch.float16)
+    assert (tracker.dtype, tracker.store_dtype) == want
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-@pytest.mark.parametrize("precision", ["fp32", "auto"])
+@pytest.mark.parametrize("precision", ["fp32", "mixed", "auto"])
 def test_cuda_matches_cpu(pair, points, precision):
     """The same code path on a GPU: positions within 0.05 px of the CPU's for 99 % of the points
-    (fp32; 0.1 px with each device's own default precision), status equal for 98 %."""
+    (fp32 and mixed; 0.1 px with each device's own default precision), status equal for 98 %."""
     cpu = _track(DeepTracker(precision=precision), pair, points)
     gpu = _track(DeepTracker(device="cuda", precision=precision), pair, points)
     d = np.abs(gpu.points - cpu.points).max(1)
-    assert np.quantile(d, 0.99) <= (0.05 if precision == "fp32" else 0.1)
+    assert np.quantile(d, 0.99) <= (0.1 if precision == "auto" else 0.05)
     assert (gpu.found == cpu.found).mean() >= 0.98
 
 

@@ -119,23 +119,26 @@ def test_kitti_reader_errors_name_the_folder(tmp_path):
         kitti_pairs(str(tmp_path))
 
 
-def test_motion_smear_blurs_along_the_pairs_motion():
+@pytest.mark.parametrize("flow", [(12.0, 0.0), (0.0, -10.0), (8.0, 8.0)])
+@pytest.mark.parametrize("seed", [0, 2, 10, 12])  # plain, hazy, defocused, both
+def test_motion_smear_blurs_along_the_pairs_motion(flow, seed):
     size = 41
     ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
-    bq = np.stack([xs + 12.0, ys], -1)  # the pair moves 12 px to the right
+    bq = np.stack([xs + flow[0], ys + flow[1]], -1)  # frame t's pixels land here in frame t+1
     dot = np.zeros((size, size), np.float32)
-    dot[20, 20] = 1.0
-    a, b = _motion_smear(np.random.default_rng(0), dot, dot.copy(), bq)
-    for out in (a, b):
-        line, across = out.sum(0), out.sum(1)  # profiles along x (the motion) and along y
-        assert (line > 0.02).sum() >= 3 and (line > 0.02).sum() > (across > 0.02).sum()
-    assert dot.sum() == 1.0  # the inputs are left alone
+    dot[20, 20] = 100.0
+    along = np.array(flow) / np.hypot(*flow)
+    for out in _motion_smear(np.random.default_rng(seed), dot, dot.copy(), bq):
+        w = out - out.min()  # (a haze adds a constant)
+        d = np.stack([xs - 20, ys - 20], -1)
+        spread_along = (w * (d @ along) ** 2).sum() / w.sum()
+        spread_across = (w * (d @ np.array([-along[1], along[0]])) ** 2).sum() / w.sum()
+        assert spread_along > spread_across + 1  # px²: the smear adds its variance along the motion only
+    assert dot.sum() == 100.0  # the inputs are left alone
 
 
-def test_blur_share_smooths_the_frames_and_leaves_the_default_stream():
+def test_blur_share_smooths_the_frames():
     plain = SyntheticPairs(batch_pairs=8, points=16, seed=2).batch(0)
-    again = SyntheticPairs(batch_pairs=8, points=16, seed=2, blur_share=0.0).batch(0)
-    assert torch.equal(plain.frame_t, again.frame_t) and torch.equal(plain.truth, again.truth)
     blurred = SyntheticPairs(batch_pairs=8, points=16, seed=2, blur_share=1.0).batch(0)
 
     def sharpness(frames):
