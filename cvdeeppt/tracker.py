@@ -413,8 +413,9 @@ class DeepTracker:
         lie on the map.
 
         Windows are not materialised as ``(n, C, 37, 37)``: small maps are correlated densely with
-        every query, large ones gathered row-major from the channels-last map (and, where the maps are
-        kept in another dtype, converted after the gather).
+        every query (such a map comes in the compute dtype: :meth:`_search` converts it once), large ones
+        gathered row-major from the channels-last map and, where the maps are kept in another dtype,
+        converted after the gather.
         """
         h, w, c = next_map.shape
         q = torch.from_numpy(query).to(self.device)
@@ -429,7 +430,7 @@ class DeepTracker:
         elif dense:  # every window on the map: the centre's index plus fixed offsets
             idx = (ctr[:, 1] * w + ctr[:, 0])[:, None] + (offsets[:, None] * w + offsets[None, :]).flatten()
         if dense:
-            return (vec @ flat.to(self.dtype).T).gather(1, idx)
+            return (vec @ flat.T).gather(1, idx)
         windows = self._window_buffer(len(q), c, next_map.dtype)  # (n * 37, 37 * C)
         if border:
             torch.index_select(flat, 0, idx.flatten(), out=windows.view(-1, c))

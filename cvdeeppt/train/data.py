@@ -252,6 +252,11 @@ def _motion_blur(img: np.ndarray, length: float, angle_deg: float) -> np.ndarray
     return cv2.filter2D(img, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT_101)
 
 
+def _smear_pair(rng: np.random.Generator, frames, length: float, angle: float) -> list:
+    """Each frame motion-blurred by about ``length`` px at about ``angle`` degrees (jittered per frame)."""
+    return [_motion_blur(f, length * np.exp(rng.normal(0, 0.15)), angle + rng.normal(0, 8)) for f in frames]
+
+
 def _motion_smear(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.ndarray, bq: np.ndarray):
     """Both frames blurred along the pair's motion at the crop centre (``bq``: the truth map), by 30 to
     100 % of its length (2 to 16 px; a random direction where it barely moves), each frame's length and
@@ -261,8 +266,7 @@ def _motion_smear(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.nd
     speed = float(np.hypot(*flow))
     angle = np.degrees(np.arctan2(flow[1], flow[0])) if speed >= 2 else rng.uniform(0, 180)
     length = float(np.clip(speed * rng.uniform(0.3, 1.0), 2, 16)) if speed >= 2 else rng.uniform(2, 8)
-    out = [_motion_blur(f, length * np.exp(rng.normal(0, 0.15)), angle + rng.normal(0, 8))
-           for f in (frame_t, frame_t1)]
+    out = _smear_pair(rng, (frame_t, frame_t1), length, angle)
     if rng.random() < 0.3:
         sigma = rng.uniform(1.0, 2.5)
         out = [cv2.GaussianBlur(f, (0, 0), sigma) for f in out]
@@ -352,8 +356,7 @@ class SyntheticPairs(IterableDataset):
             frame_t, frame_t1 = frame_t * gain, frame_t1 * gain
         if strong and rng.random() < 0.4:  # a fast camera: both frames smeared along about one direction
             length, angle = rng.uniform(4, 16), rng.uniform(0, 180)
-            frame_t = _motion_blur(frame_t, length * np.exp(rng.normal(0, 0.15)), angle + rng.normal(0, 8))
-            frame_t1 = _motion_blur(frame_t1, length * np.exp(rng.normal(0, 0.15)), angle + rng.normal(0, 8))
+            frame_t, frame_t1 = _smear_pair(rng, (frame_t, frame_t1), length, angle)
         if self.blur_share > 0 and rng.random() < self.blur_share:  # (no draw at 0: older streams unchanged)
             frame_t, frame_t1 = _motion_smear(rng, frame_t, frame_t1, bq)
         frame_t, frame_t1 = _photometric(rng, frame_t), _photometric(rng, frame_t1)
