@@ -23,13 +23,14 @@ klt_fb
 deep_fast
     ``deep`` with the lighter packaged model (``model="deeppt_fast"``: a 16-channel tower with
     32-d features, trained by the same program on the same data); ``--weights`` does not change it.
-deep_raw, deep_init, deep_own, deep_noscale, deep_novote, deep_mixed
+deep_raw, deep_init, deep_own, deep_median, deep_noscale, deep_novote, deep_mixed
     Variants of ``deep`` with one part changed (through :class:`cvdeeppt.DeepTracker`, the same
     weights): ``deep_raw``
     without the final Lucas-Kanade refinement (the score map's quadratic peak fit only);
     ``deep_init`` with a second search window around the initial guess at every level below the top
     (``keep_initial=True``, off by default);
     ``deep_own`` without the fallback (status-0 points stay where their own match went);
+    ``deep_median`` with the fallback's median motion only, not its affine fit (``fallback_affine=0``);
     ``deep_noscale`` without the search with resized features (``scales=()``);
     ``deep_novote`` with it but without the regions' votes for a factor (``scale_votes=0``);
     ``deep_mixed`` in ``precision="mixed"`` (the fp32 tower and matching, feature maps kept in fp16:
@@ -62,7 +63,7 @@ LK_PARAMS = dict(
 )
 
 #: Method names in the order they are run and reported.
-METHOD_NAMES = ("deep", "deep_fast", "deep_raw", "deep_init", "deep_own", "deep_noscale", "deep_novote",
+METHOD_NAMES = ("deep", "deep_fast", "deep_raw", "deep_init", "deep_own", "deep_median", "deep_noscale", "deep_novote",
                 "deep_mixed", "klt", "klt_fb", "dis")
 #: What runs when ``--methods`` is not given.
 DEFAULT_METHODS = ("deep", "deep_fast", "klt", "klt_fb", "dis")
@@ -180,8 +181,8 @@ def _call_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray, model) -> Re
 
 
 _ABLATIONS = {"deep_raw": dict(refine=False), "deep_init": dict(keep_initial=True), "deep_own": dict(fallback=False),
-              "deep_noscale": dict(scales=()), "deep_novote": dict(scale_votes=0),
-              "deep_mixed": dict(precision="mixed")}
+              "deep_median": dict(fallback_affine=0.0), "deep_noscale": dict(scales=()),
+              "deep_novote": dict(scale_votes=0), "deep_mixed": dict(precision="mixed")}
 _ABLATION_TRACKERS: Dict[str, object] = {}
 # the weights of deep and its variants: the packaged ones, or a file given to set_deep_weights
 _DEEP_MODEL: Dict[str, object] = {"model": "deeppt", "path": None, "sha256": None}

@@ -48,6 +48,12 @@ DEFAULTS = {
                               # not a region's resized match nor a point weak_check withdrew: those stay
     "fallback_spread": 4.0,   # ... only where those neighbours agree: the median of their flows' distances
                               # (larger coordinate) from their median flow is at most this (px)
+    "fallback_affine": 2.0,   # > 0: the fallback also fits an affine motion to those neighbours' flows (a surface
+                              # turning or zooming), used where the median of its residuals (larger coordinate)
+                              # is at most this (px) and at least 5 neighbours are found; each guess is refined
+                              # and the one with the higher matcher logit wins (0: the median motion only)
+    "fallback_levels": 1,     # pyramid levels of the Lucas-Kanade step refining the fallback's guesses (cv2's
+                              # maxLevel; the guess is near, more levels let the step wander off to another minimum)
     "neighbour_pool": 4096,   # at most this many points (evenly subsampled) serve as neighbours (trusted ones,
                               # or found ones for the fallback) and as a region's voters
     "scales": (0.8, 1.25),    # points still under trust_threshold are searched again with frame t resized by
@@ -134,8 +140,13 @@ def _check_gray(name: str, img) -> None:
 
 _PRECISIONS = ("auto", "fp32", "bf16", "mixed")  # values of the precision option
 _PRECISION_TEXT = "'auto', 'fp32', 'bf16' or 'mixed'"
-_ZERO_OK = ("dense_pixels", "neighbours", "scale_votes")  # int options for which 0 is allowed
+_ZERO_OK = ("dense_pixels", "neighbours", "scale_votes", "refine_levels", "fallback_levels")  # int options for which 0 is allowed
 _MAXIMA = {"scale_votes": 256}  # int options with an upper bound (memory: a row of indices per point)
+# the fallback's affine fit: the ridge on its linear part (px^2; among 0.3 to 300 on the shared pairs, 1 to 3
+# equal and best) and the largest gradient of the motion it believes (px per px; a steeper fit comes from
+# nearly collinear neighbours, not from a surface; 0.5 cost 0.2 point on Sintel, 1 nothing)
+_AFFINE_RIDGE = 1.0
+_AFFINE_MAX_GRADIENT = 1.0
 
 
 def _check_options(options: dict) -> None:
@@ -518,11 +529,12 @@ class DeepTracker:
         the factor (``scale_votes``; its peak off the window border); elsewhere the point goes back to
         its own match, not found whatever its score. With ``fallback`` (and ``neighbours`` > 0), points
         not found whose score is under ``trust_threshold`` get the median motion of their
-        ``neighbours`` nearest found points where those agree within ``fallback_spread`` (refined by
-        Lucas-Kanade where it agrees) and keep ``found`` False (a region's resized match and a point
-        ``weak_check`` withdrew stay where they went). ``min_eigenvalues`` is accepted for
-        callers that ask for ``min_eig``; it is always computed. Bad arguments raise
-        :class:`~cvdeeppt.InputError`.
+        ``neighbours`` nearest found points where those agree within ``fallback_spread``, or their
+        affine motion where it fits them within ``fallback_affine`` (where both do, the guess the
+        matcher's logit prefers; each refined by Lucas-Kanade where it agrees) and keep ``found``
+        False (a region's resized match and a point ``weak_check`` withdrew stay where they went).
+        ``min_eigenvalues`` is accepted for callers that ask for ``min_eig``; it is always computed.
+        Bad arguments raise :class:`~cvdeeppt.InputError`.
         """
         max_level, win_size, criteria, min_eig_threshold = self._check_track(
             prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold)
@@ -648,22 +660,39 @@ class DeepTracker:
         return found
 
     def _fallback(self, prev_gray, next_gray, p, est, found, sc, win_size, criteria, min_eig_threshold, keep=None):
-        """Points not found whose own match scored under ``trust_threshold`` moved by the median motion
-        of their ``neighbours`` nearest found points where those agree (``fallback_spread``), then
-        refined by Lucas-Kanade where it agrees. ``keep`` (bool per point): points left where they are."""
+        """Points not found whose own match scored under ``trust_threshold`` moved by the motion of their
+        ``neighbours`` nearest found points: their median motion where they agree (``fallback_spread``)
+        and their affine motion where it fits them (``fallback_affine``), each refined by Lucas-Kanade
+        (``fallback_levels``) where it agrees; where both apply, the guess with the higher matcher logit.
+        ``keep`` (bool per point): points left where they are."""
         low = np.flatnonzero((sc < self.options["trust_threshold"]) & ~found & (True if keep is None else ~keep))
         if len(low) == 0 or self.options["neighbours"] < 1 or found.sum() < 2:
             return est
-        flow, spread = self._neighbour_flow(p, est.astype(np.float64) - p, found, with_spread=True, at=low)
-        agree = spread <= self.options["fallback_spread"]
-        low, flow = low[agree], flow[agree]
-        if len(low) == 0:
-            return est
-        guess = p[low] + flow
-        if self.options["refine"]:
-            guess = self._refine(prev_gray, next_gray, p[low], guess, win_size, criteria, min_eig_threshold)
+        flow = est.astype(np.float64) - p
+        median, spread = self._neighbour_flow(p, flow, found, with_spread=True, at=low)
+        guesses = [(median, spread <= self.options["fallback_spread"])]
+        if self.options["fallback_affine"] > 0:
+            affine, residual = self._neighbour_affine(p, flow, found, low)
+            guesses.append((affine, residual <= self.options["fallback_affine"]))
+        refined = []
+        for g, ok in guesses:
+            g = p[low] + g
+            if self.options["refine"] and ok.any():
+                g[ok] = self._refine(prev_gray, next_gray, p[low[ok]], g[ok], win_size, criteria, min_eig_threshold,
+                                     levels=self.options["fallback_levels"])
+            refined.append(g)
         est = est.copy()
-        est[low] = guess.astype(np.float32)
+        use = guesses[0][1]
+        est[low[use]] = refined[0][use].astype(np.float32)
+        if len(guesses) > 1:
+            ok = guesses[1][1]
+            both = np.flatnonzero(ok & use)
+            if len(both):  # the matcher decides (ties: the median motion)
+                prev_pyr, next_pyr = self.pyramid(prev_gray), self.pyramid(next_gray)
+                at_median = self._logit_at(prev_pyr, next_pyr, p[low[both]], refined[0][both])
+                at_affine = self._logit_at(prev_pyr, next_pyr, p[low[both]], refined[1][both])
+                ok[both] = at_affine > at_median
+            est[low[ok]] = refined[1][ok].astype(np.float32)
         return est
 
     def _pair_bytes(self, h: int, w: int) -> int:
@@ -804,6 +833,28 @@ class DeepTracker:
         if nn.shape[1] >= 3:
             spread = np.median(np.abs(near - out[:, None]).max(2), axis=1)
         return (out, spread) if with_spread else out
+
+    def _neighbour_affine(self, p: np.ndarray, flow: np.ndarray, found: np.ndarray, at: np.ndarray):
+        """Per point of index ``at``, the flow ``(n, 2)`` at the point of an affine motion fitted to the
+        ``flow`` of its ``neighbours`` nearest other ``found`` points, and the median over them of its
+        residual (larger coordinate, px; infinite where fewer than 5 neighbours are found, or where
+        the fit's gradient exceeds :data:`_AFFINE_MAX_GRADIENT`, as a nearly degenerate set of
+        neighbours gives).
+
+        Least squares in the offsets from the point, with a ridge of :data:`_AFFINE_RIDGE` px^2 on the
+        linear part, so neighbours in a line give no gradient across it.
+        """
+        out, residual = np.zeros((len(at), 2)), np.full(len(at), np.inf)
+        nn = self._others(p, np.flatnonzero(found), at, self.options["neighbours"])
+        if nn.shape[1] < 5:
+            return out, residual
+        x = np.concatenate([p[nn] - p[at][:, None], np.ones(nn.shape + (1,))], 2)  # (n, k, 3)
+        y = flow[nn]  # (n, k, 2)
+        gram = np.einsum("nki,nkj->nij", x, x) + np.diag([_AFFINE_RIDGE, _AFFINE_RIDGE, 0.0])
+        coef = np.linalg.solve(gram, np.einsum("nki,nkj->nij", x, y))  # (n, 3, 2): linear part, then the flow
+        residual = np.median(np.abs(np.einsum("nki,nij->nkj", x, coef) - y).max(2), axis=1)
+        residual[np.abs(coef[:, :2]).max((1, 2)) > _AFFINE_MAX_GRADIENT] = np.inf
+        return coef[:, 2], residual
 
     def _deep_any(self, prev_gray, next_gray, p, initial, top, win_size, criteria, extra=None, keep_initial=True,
                   scale=1.0):
@@ -964,14 +1015,16 @@ class DeepTracker:
             flags=cv2.OPTFLOW_USE_INITIAL_FLOW | cv2.OPTFLOW_LK_GET_MIN_EIGENVALS)
         return np.nan_to_num(err.ravel().astype(np.float32), nan=0.0)
 
-    def _refine(self, prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold, scale=1.0):
+    def _refine(self, prev_gray, next_gray, p, est, win_size, criteria, min_eig_threshold, scale=1.0, levels=None):
         """Lucas-Kanade seeded by the deep estimate, kept only where it agrees with it (and, at scale 1,
         with the matcher, see ``refine_logit_drop``).
 
         ``scale`` other than 1: from ``prev_gray`` resized by this factor (cut or padded to the size of
-        ``next_gray``), where the point sits at its position there.
+        ``next_gray``), where the point sits at its position there. ``levels``: cv2's ``maxLevel``
+        (default ``refine_levels``).
         """
         o = self.options
+        levels = o["refine_levels"] if levels is None else levels
         prev_pyr, next_pyr = self.pyramid(prev_gray), self.pyramid(next_gray)
         if scale != 1:
             prev_pyr = prev_pyr.rescaled(scale)
@@ -987,15 +1040,14 @@ class DeepTracker:
                                           cv2.BORDER_REPLICATE)
         lk, st, _ = _opencv.calcOpticalFlowPyrLK(
             prev_img, next_img, p32, est.astype(np.float32).reshape(-1, 1, 2), winSize=tuple(win_size),
-            maxLevel=o["refine_levels"], criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-            minEigThreshold=min_eig_threshold)
+            maxLevel=levels, criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, minEigThreshold=min_eig_threshold)
         lk = lk.reshape(-1, 2).astype(np.float64)
         keep = (st.ravel() > 0) & np.isfinite(lk).all(1)
         keep &= np.linalg.norm(lk - est, axis=1) <= o["refine_max_shift"]
         if o["refine_fb"] > 0:
             back, st_b, _ = _opencv.calcOpticalFlowPyrLK(
                 next_img, prev_img, lk.astype(np.float32).reshape(-1, 1, 2), p32.copy(),
-                winSize=tuple(win_size), maxLevel=o["refine_levels"], criteria=criteria,
+                winSize=tuple(win_size), maxLevel=levels, criteria=criteria,
                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW, minEigThreshold=min_eig_threshold)
             keep &= (st_b.ravel() > 0) & (np.abs(back.reshape(-1, 2) - p).max(1) < o["refine_fb"])
         if scale == 1:

@@ -135,8 +135,8 @@ def test_fallback_places_untrackable_points_by_their_found_neighbours():
     err_off = np.abs(r_off.points[:20] - (blank + shift)).max(1)
     assert not r_on.found[:20].any() and r_on.found[20:].mean() > 0.9
     assert np.quantile(err_on, 0.9) < 0.1 and np.median(err_off) > 1.0, (err_on, err_off)
-    # neighbours that disagree (spread above fallback_spread) place nobody
-    strict = DeepTracker(fallback_spread=0.0)
+    # neighbours that disagree (spread above fallback_spread, no affine fit) place nobody
+    strict = DeepTracker(fallback_spread=0.0, fallback_affine=0.0)
     flow, spread = strict._neighbour_flow(pts.astype(np.float64), (r_on.points - pts).astype(np.float64),
                                           r_on.found, with_spread=True)
     r_strict = strict.track(img, nxt, pts, max_level=2)
@@ -191,9 +191,10 @@ def _zoomed(factor, h=240, w=320):
 @pytest.mark.parametrize("model", ["deeppt", "deeppt_fast"])
 def test_scale_search_finds_points_on_a_zoomed_image(model):
     """Frame t + 1 is frame t shrunk to 0.7: the plain search loses many points; searching the
-    low-score ones with frame t resized (``scales``) finds more of them, and leaves the others alone."""
+    low-score ones with frame t resized (``scales``) finds more of them, and leaves the others alone.
+    (The fallback's affine fit, which places many of the points the plain search loses, is off in both.)"""
     img, nxt, pts, truth = _zoomed(0.7)
-    on, off = DeepTracker(model), DeepTracker(model, scales=())
+    on, off = DeepTracker(model, fallback_affine=0.0), DeepTracker(model, scales=(), fallback_affine=0.0)
     r_on, r_off = on.track(img, nxt, pts, max_level=3), off.track(img, nxt, pts, max_level=3)
     right_on = np.linalg.norm(r_on.points - truth, axis=1) <= 3
     right_off = np.linalg.norm(r_off.points - truth, axis=1) <= 3
@@ -290,8 +291,9 @@ def test_a_region_votes_for_its_factor(model):
     shrinking to 0.65), the region's factor places its low-score points, found or not; a region that
     only shifts is left exactly as it was, its low-score points included."""
     img, nxt, pts, truth, zoomed = _half_zoomed(0.65)
-    on = DeepTracker(model).track(img, nxt, pts, max_level=3)
-    off = DeepTracker(model, scale_votes=0).track(img, nxt, pts, max_level=3)
+    # (without the fallback's affine fit, which places many of those points too)
+    on = DeepTracker(model, fallback_affine=0.0).track(img, nxt, pts, max_level=3)
+    off = DeepTracker(model, scale_votes=0, fallback_affine=0.0).track(img, nxt, pts, max_level=3)
     right_on = np.linalg.norm(on.points - truth, axis=1) <= 3
     right_off = np.linalg.norm(off.points - truth, axis=1) <= 3
     assert zoomed.sum() > 100 and (~zoomed).sum() > 100
@@ -344,12 +346,96 @@ def test_weak_check_only_withdraws_status(pair, points):
     np.testing.assert_array_equal(on.points[lost], off.points[lost])
 
 
+def _zoomed_112(img):
+    """``img`` zoomed by 1.12 about its centre and shifted by (3, -2): the pair and the affine map."""
+    h, w = img.shape
+    m = np.float32([[1.12, 0, 3.0 - 0.06 * w], [0, 1.12, -2.0 - 0.06 * h]])
+    return cv2.warpAffine(img, m, (w, h), borderMode=cv2.BORDER_REFLECT), m
+
+
+def _hole_and_ring(seed):
+    """20 points in a hole (130-190 x 100-140 of a 320x240 image), 130 around it, 20 to 80 px away."""
+    rng = np.random.default_rng(seed)
+    hole = rng.uniform((130, 100), (190, 140), (20, 2))
+    ring = np.concatenate([rng.uniform((50, 40), (270, 70), (50, 2)), rng.uniform((50, 170), (270, 200), (50, 2)),
+                           rng.uniform((60, 80), (95, 160), (15, 2)), rng.uniform((225, 80), (260, 160), (15, 2))])
+    return np.concatenate([hole, ring]).astype(np.float32)
+
+
+def test_fallback_fits_an_affine_motion_where_the_surface_zooms():
+    """A blank patch in a pair zoomed by 1.12, with the median motion off (``fallback_spread=0``): the
+    found points around it fit an affine motion, which places the blank points; nothing else changes
+    (``fallback_affine=0``: they stay where their own match went)."""
+    img = textured_image(240, 320)
+    img[80:160, 110:210] = 128
+    nxt, m = _zoomed_112(img)
+    pts = _hole_and_ring(5)
+    truth = pts @ m[:, :2].T + m[:, 2]
+    on, off = DeepTracker(fallback_spread=0.0), DeepTracker(fallback_spread=0.0, fallback_affine=0.0)
+    r_on, r_off = on.track(img, nxt, pts, max_level=2), off.track(img, nxt, pts, max_level=2)
+    err_on = np.abs(r_on.points[:20] - truth[:20]).max(1)
+    err_off = np.abs(r_off.points[:20] - truth[:20]).max(1)
+    assert not r_on.found[:20].any() and np.abs(r_on.points[20:] - truth[20:]).max(1).mean() < 0.5
+    # (the neighbours' own errors, a few tenths of a px, grow with the distance the fit reaches over)
+    assert np.median(err_on) < 1.0 and np.quantile(err_on, 0.9) < 2.0 and np.median(err_off) > 10, (err_on, err_off)
+    np.testing.assert_array_equal(r_on.found, r_off.found)
+    np.testing.assert_array_equal(r_on.score, r_off.score)
+    np.testing.assert_array_equal(r_on.points[20:], r_off.points[20:])
+
+
+def test_fallback_takes_the_guess_the_matcher_prefers():
+    """Where both the median and the affine motion of a hole's neighbours apply, on a textured pair
+    zoomed by 1.12 (unrefined guesses): the affine one, exact, has the higher logit and wins; without
+    it the median motion, which misses by pixels, stands."""
+    img = textured_image(240, 320)
+    nxt, m = _zoomed_112(img)
+    p = _hole_and_ring(6).astype(np.float64)
+    truth = p @ m[:, :2].T + m[:, 2]
+    found = np.arange(len(p)) >= 20
+    est = np.where(found[:, None], truth, p).astype(np.float32)  # the hole's own matches: nowhere
+    sc = np.where(found, 0.9, 0.1).astype(np.float32)
+    kw = dict(win_size=(21, 21), criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01),
+              min_eig_threshold=1e-4)
+    both = DeepTracker(refine=False, fallback_spread=100.0, fallback_affine=100.0)
+    median = DeepTracker(refine=False, fallback_spread=100.0, fallback_affine=0.0)
+    err_both = np.abs(both._fallback(img, nxt, p, est, found, sc, **kw)[:20] - truth[:20]).max(1)
+    err_median = np.abs(median._fallback(img, nxt, p, est, found, sc, **kw)[:20] - truth[:20]).max(1)
+    assert np.median(err_median) > 2.0 and np.quantile(err_both, 0.9) < 0.2, (err_both, err_median)
+    # refined, each guess by Lucas-Kanade on fallback_levels levels, near the truth (the zoom biases its
+    # translation-only step by tenths of a px)
+    refined, levels = DeepTracker(fallback_spread=100.0, fallback_affine=100.0), []
+    plain = refined._refine
+    refined._refine = lambda *a, **k: levels.append(k.get("levels")) or plain(*a, **k)
+    err = np.abs(refined._fallback(img, nxt, p, est, found, sc, **kw)[:20] - truth[:20]).max(1)
+    assert levels == [1, 1] and np.median(err) < 0.3, (levels, err)
+
+
+def test_neighbour_affine_recovers_an_affine_flow():
+    tracker = DeepTracker()
+    rng = np.random.default_rng(1)
+    p = rng.uniform(0, 200, (300, 2))
+    a, t = np.array([[0.1, -0.05], [0.08, 0.12]]), np.array([4.0, -3.0])
+    flow = p @ a.T + t
+    found = np.ones(len(p), bool)
+    found[::3] = False  # fitted to found points only: the others' flow is noise
+    flow[~found] += rng.normal(0, 50, (int((~found).sum()), 2))
+    at = np.arange(0, len(p), 3)
+    pred, residual = tracker._neighbour_affine(p, flow, found, at)
+    np.testing.assert_allclose(pred, p[at] @ a.T + t, atol=0.05)
+    assert residual.max() < 0.1
+    few = np.zeros(len(p), bool)
+    few[1:5] = True  # 4 found points: too few to fit
+    _, residual = tracker._neighbour_affine(p, flow, few, at)
+    assert np.isinf(residual).all()
+
+
 def test_the_fallback_leaves_kept_points_where_they_are(pair, points):
     tracker = DeepTracker()
     p = points.astype(np.float64)
     est = (p + 3.0).astype(np.float32)
     found, sc = np.zeros(len(p), bool), np.zeros(len(p), np.float32)
-    found[::2] = True  # neighbours for the others, all not found
+    found[::2] = True  # neighbours for the others, all not found (and gone elsewhere)
+    est[1::2] -= 8.0
     sc[1::4] = 0.8  # of those, trusted ones (at trust_threshold 0.75)
     sc[3::4] = 0.6  # and ones found-worthy by their score alone (score_threshold 0.5): not trusted
     kw = dict(win_size=(21, 21), criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01),

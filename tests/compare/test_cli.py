@@ -192,13 +192,14 @@ def test_deep_ablations_differ_from_deep_only_where_they_should():
     nxt = cv2.warpAffine(img, np.float32([[1, 0, 4.3], [0, 1, -2.6]]), (240, 160), borderMode=cv2.BORDER_REFLECT)
     pts = np.random.default_rng(0).uniform(20, 140, (80, 1, 2)).astype(np.float32)
     ref, st, _ = get_method("deep")(img, nxt, pts)
-    for name in ("deep_raw", "deep_init", "deep_own", "deep_noscale", "deep_novote", "deep_mixed"):
+    for name in ("deep_raw", "deep_init", "deep_own", "deep_median", "deep_noscale", "deep_novote", "deep_mixed"):
         p, s, dt = get_method(name)(img, nxt, pts)
         assert p.shape == ref.shape and p.dtype == np.float32 and s.dtype == bool and dt > 0
     from compare.methods import _ABLATION_TRACKERS
 
     assert _ABLATION_TRACKERS["deep_noscale"].options["scales"] == ()  # the one part changed
     assert _ABLATION_TRACKERS["deep_novote"].options["scale_votes"] == 0
+    assert _ABLATION_TRACKERS["deep_median"].options["fallback_affine"] == 0
     assert _ABLATION_TRACKERS["deep_mixed"].store_dtype == torch.float16
     own, st_own, _ = get_method("deep_own")(img, nxt, pts)
     np.testing.assert_array_equal(st_own, st)
