@@ -140,7 +140,8 @@ def _check_gray(name: str, img) -> None:
 
 _PRECISIONS = ("auto", "fp32", "bf16", "mixed")  # values of the precision option
 _PRECISION_TEXT = "'auto', 'fp32', 'bf16' or 'mixed'"
-_ZERO_OK = ("dense_pixels", "neighbours", "scale_votes", "refine_levels", "fallback_levels")  # int options for which 0 is allowed
+# int options for which 0 is allowed
+_ZERO_OK = ("dense_pixels", "neighbours", "scale_votes", "refine_levels", "fallback_levels")
 _MAXIMA = {"scale_votes": 256}  # int options with an upper bound (memory: a row of indices per point)
 # the fallback's affine fit: the ridge on its linear part (px^2; among 0.3 to 300 on the shared pairs, 1 to 3
 # equal and best) and the largest gradient of the motion it believes (px per px; a steeper fit comes from
