@@ -44,14 +44,16 @@ DEFAULTS = {
     "neighbours": 8,          # > 0: also search, at level 0, around the median motion of this many nearest
                               # other points whose first match is trusted (0: off)
     "fallback": True,         # a point left not found (status 0) with a score under trust_threshold is placed
-                              # by the median motion of its `neighbours` nearest found points (refined by LK);
+                              # by the motion of its `neighbours` nearest found points (refined by LK);
                               # not a region's resized match nor a point weak_check withdrew: those stay
-    "fallback_spread": 4.0,   # ... only where those neighbours agree: the median of their flows' distances
+    "fallback_spread": 4.0,   # ... their median motion where they agree: the median of their flows' distances
                               # (larger coordinate) from their median flow is at most this (px)
     "fallback_affine": 2.0,   # > 0: the fallback also fits an affine motion to those neighbours' flows (a surface
                               # turning or zooming), used where the median of its residuals (larger coordinate)
-                              # is at most this (px) and at least 5 neighbours are found; each guess is refined
-                              # and the one with the higher matcher logit wins (0: the median motion only)
+                              # is at most this (px) and under half the neighbours' spread (fallback_spread's
+                              # measure), and at least 5 neighbours are found (never with `neighbours` under 5);
+                              # where both guesses apply, each is refined (with `refine`) and the one
+                              # with the higher matcher logit wins (0: the median motion only)
     "fallback_levels": 1,     # pyramid levels of the Lucas-Kanade step refining the fallback's guesses (cv2's
                               # maxLevel; the guess is near, more levels let the step wander off to another minimum)
     "neighbour_pool": 4096,   # at most this many points (evenly subsampled) serve as neighbours (trusted ones,
@@ -148,6 +150,9 @@ _MAXIMA = {"scale_votes": 256}  # int options with an upper bound (memory: a row
 # nearly collinear neighbours, not from a surface; 0.5 cost 0.2 point on Sintel, 1 nothing)
 _AFFINE_RIDGE = 1.0
 _AFFINE_MAX_GRADIENT = 1.0
+# ... and how much better than their median it must explain the neighbours' motions: its residual under this
+# share of their spread (else, as under a plain shift, it only extrapolates their errors; among 0.25, 0.5, 1)
+_AFFINE_GAIN = 0.5
 
 
 def _check_options(options: dict) -> None:
@@ -663,7 +668,8 @@ class DeepTracker:
     def _fallback(self, prev_gray, next_gray, p, est, found, sc, win_size, criteria, min_eig_threshold, keep=None):
         """Points not found whose own match scored under ``trust_threshold`` moved by the motion of their
         ``neighbours`` nearest found points: their median motion where they agree (``fallback_spread``)
-        and their affine motion where it fits them (``fallback_affine``), each refined by Lucas-Kanade
+        and their affine motion where it fits them (``fallback_affine``) clearly better than their median
+        (:data:`_AFFINE_GAIN`), each refined by Lucas-Kanade
         (``fallback_levels``) where it agrees; where both apply, the guess with the higher matcher logit.
         ``keep`` (bool per point): points left where they are."""
         low = np.flatnonzero((sc < self.options["trust_threshold"]) & ~found & (True if keep is None else ~keep))
@@ -674,7 +680,8 @@ class DeepTracker:
         guesses = [(median, spread <= self.options["fallback_spread"])]
         if self.options["fallback_affine"] > 0:
             affine, residual = self._neighbour_affine(p, flow, found, low)
-            guesses.append((affine, residual <= self.options["fallback_affine"]))
+            fits = (residual <= self.options["fallback_affine"]) & (residual < _AFFINE_GAIN * spread)
+            guesses.append((affine, fits))
         refined = []
         for g, ok in guesses:
             g = p[low] + g
@@ -792,15 +799,16 @@ class DeepTracker:
         return np.concatenate([np.asarray(at)[:, None], self._others(p, np.arange(len(p)), at, k - 1)], 1)
 
     def _others(self, p: np.ndarray, pool: np.ndarray, at: np.ndarray, k: int) -> np.ndarray:
-        """Indices ``(len(at), k')`` into ``p`` of the ``k' = min(k, candidates - 1)`` (0 if negative)
-        points of ``pool`` nearest each point of index ``at``, itself excluded, nearest first; at most
-        ``neighbour_pool`` candidates (``pool`` evenly subsampled), distances in blocks, so memory stays
-        linear in the number of points."""
+        """Indices ``(len(at), k')`` into ``p`` of the ``k'`` points of ``pool`` nearest each point of index
+        ``at``, itself excluded, nearest first (``k' = min(k, candidates)``, one fewer where some point of
+        ``at`` is itself a candidate); at most ``neighbour_pool`` candidates (``pool`` evenly subsampled),
+        distances in blocks, so memory stays linear in the number of points."""
         cap = self.options["neighbour_pool"]
         if len(pool) > cap:
             pool = pool[np.linspace(0, len(pool) - 1, cap).round().astype(np.int64)]
         at = np.asarray(at)
-        k = max(min(k, len(pool) - 1), 0)  # the point itself may be a candidate: one fewer for sure
+        own = bool(np.isin(at, pool).any())  # a point among the candidates is not its own neighbour: one fewer
+        k = max(min(k, len(pool) - own), 0)
         out = np.empty((len(at), k), np.int64)
         if k == 0:
             return out

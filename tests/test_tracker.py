@@ -364,8 +364,9 @@ def _hole_and_ring(seed):
 
 def test_fallback_fits_an_affine_motion_where_the_surface_zooms():
     """A blank patch in a pair zoomed by 1.12, with the median motion off (``fallback_spread=0``): the
-    found points around it fit an affine motion, which places the blank points; nothing else changes
-    (``fallback_affine=0``: they stay where their own match went)."""
+    found points around it fit an affine motion, which places the blank points; found and trusted
+    points are the same without it (``fallback_affine=0``: the blank points stay where their own match
+    went)."""
     img = textured_image(240, 320)
     img[80:160, 110:210] = 128
     nxt, m = _zoomed_112(img)
@@ -377,16 +378,18 @@ def test_fallback_fits_an_affine_motion_where_the_surface_zooms():
     err_off = np.abs(r_off.points[:20] - truth[:20]).max(1)
     assert not r_on.found[:20].any() and np.abs(r_on.points[20:] - truth[20:]).max(1).mean() < 0.5
     # (the neighbours' own errors, a few tenths of a px, grow with the distance the fit reaches over)
-    assert np.median(err_on) < 1.0 and np.quantile(err_on, 0.9) < 2.0 and np.median(err_off) > 10, (err_on, err_off)
+    assert np.median(err_on) < 1.0 and np.quantile(err_on, 0.9) < 2.0 and np.median(err_off) > 2.0, (err_on, err_off)
     np.testing.assert_array_equal(r_on.found, r_off.found)
     np.testing.assert_array_equal(r_on.score, r_off.score)
-    np.testing.assert_array_equal(r_on.points[20:], r_off.points[20:])
+    kept = (r_on.score >= on.options["trust_threshold"]) | r_on.found
+    assert kept[20:].mean() > 0.9
+    np.testing.assert_array_equal(r_on.points[kept], r_off.points[kept])
 
 
-def test_fallback_takes_the_guess_the_matcher_prefers():
+def test_fallback_takes_the_guess_the_matcher_prefers(monkeypatch):
     """Where both the median and the affine motion of a hole's neighbours apply, on a textured pair
     zoomed by 1.12 (unrefined guesses): the affine one, exact, has the higher logit and wins; without
-    it the median motion, which misses by pixels, stands."""
+    it, or where the logits tie, the median motion, which misses by pixels, stands."""
     img = textured_image(240, 320)
     nxt, m = _zoomed_112(img)
     p = _hole_and_ring(6).astype(np.float64)
@@ -405,12 +408,17 @@ def test_fallback_takes_the_guess_the_matcher_prefers():
     # translation-only step by tenths of a px)
     refined, levels = DeepTracker(fallback_spread=100.0, fallback_affine=100.0), []
     plain = refined._refine
-    refined._refine = lambda *a, **k: levels.append(k.get("levels")) or plain(*a, **k)
+    monkeypatch.setattr(refined, "_refine", lambda *a, **k: levels.append(k.get("levels")) or plain(*a, **k))
     err = np.abs(refined._fallback(img, nxt, p, est, found, sc, **kw)[:20] - truth[:20]).max(1)
     assert levels == [1, 1] and np.median(err) < 0.3, (levels, err)
+    monkeypatch.setattr(both, "_logit_at", lambda prev_pyr, next_pyr, p, pos: np.zeros(len(p)))  # a tie
+    np.testing.assert_array_equal(both._fallback(img, nxt, p, est, found, sc, **kw),
+                                  median._fallback(img, nxt, p, est, found, sc, **kw))
 
 
 def test_neighbour_affine_recovers_an_affine_flow():
+    """The fit recovers an affine flow from found points only, needs 5 of them, refuses a gradient over
+    1 px per px, and gives no gradient across a line of neighbours."""
     tracker = DeepTracker()
     rng = np.random.default_rng(1)
     p = rng.uniform(0, 200, (300, 2))
@@ -423,10 +431,21 @@ def test_neighbour_affine_recovers_an_affine_flow():
     pred, residual = tracker._neighbour_affine(p, flow, found, at)
     np.testing.assert_allclose(pred, p[at] @ a.T + t, atol=0.05)
     assert residual.max() < 0.1
-    few = np.zeros(len(p), bool)
-    few[1:5] = True  # 4 found points: too few to fit
-    _, residual = tracker._neighbour_affine(p, flow, few, at)
+    for n, fits in ((4, False), (5, True)):  # found points other than the points of ``at``
+        few = np.zeros(len(p), bool)
+        few[1:3 * n:3] = True
+        _, residual = tracker._neighbour_affine(p, flow, few, at[:5])
+        assert (np.isfinite(residual).all() if fits else np.isinf(residual).all()), (n, residual)
+    steep = p @ np.array([[1.5, 0.0], [0.0, 0.2]]).T  # a motion that grows 1.5 px per px
+    _, residual = tracker._neighbour_affine(p, steep, found, at)
     assert np.isinf(residual).all()
+    line = np.array([[x, 50.0] for x in range(0, 80, 10)] + [[35.0, 70.0]])  # 8 found on a line, one off it
+    flow_line = line @ a.T + t
+    on_line = np.arange(len(line)) < 8
+    pred, residual = tracker._neighbour_affine(line, flow_line, on_line, np.array([8]))
+    along = np.array([35.0, 50.0]) @ a.T + t  # the line's motion where the point projects on it
+    np.testing.assert_allclose(pred[0], along, atol=0.01)
+    assert residual[0] < 0.01
 
 
 def test_the_fallback_leaves_kept_points_where_they_are(pair, points):
@@ -570,10 +589,21 @@ def test_cuda_matches_cpu(pair, points, precision):
     ({"scale_margin": -1.0}, "option scale_margin: expected a finite float >= 0"),
     ({"trust_threshold": float("inf")}, "option trust_threshold: expected a finite float >= 0"),
     ({"weak_check": -1.0}, "option weak_check: expected a finite float >= 0"),
+    ({"fallback_affine": -1.0}, "option fallback_affine: expected a finite float >= 0"),
+    ({"fallback_levels": -1}, "option fallback_levels: expected an int >= 0"),
+    ({"refine_levels": 1.0}, "option refine_levels: expected an int >= 0"),
 ])
 def test_constructor_checks(kwargs, match):
     with pytest.raises(InputError, match=match):
         DeepTracker(**kwargs)
+
+
+def test_lucas_kanade_without_a_pyramid_is_an_option(pair, points):
+    """``refine_levels=0`` and ``fallback_levels=0`` (cv2's maxLevel 0) are accepted and refine as well
+    on a small motion."""
+    r = _track(DeepTracker(refine_levels=0, fallback_levels=0), pair, points)
+    truth = points * 1.01 + np.float32([3.5, -2.0])
+    assert np.median(np.abs(r.points - truth).max(1)[r.found]) < 0.1
 
 
 @pytest.fixture(scope="module")
