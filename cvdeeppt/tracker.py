@@ -676,10 +676,11 @@ class DeepTracker:
         if len(low) == 0 or self.options["neighbours"] < 1 or found.sum() < 2:
             return est
         flow = est.astype(np.float64) - p
-        median, spread = self._neighbour_flow(p, flow, found, with_spread=True, at=low)
+        nn = self._others(p, np.flatnonzero(found), low, self.options["neighbours"])  # both guesses' neighbours
+        median, spread = self._neighbour_flow(p, flow, found, with_spread=True, at=low, nn=nn)
         guesses = [(median, spread <= self.options["fallback_spread"])]
         if self.options["fallback_affine"] > 0:
-            affine, residual = self._neighbour_affine(p, flow, found, low)
+            affine, residual = self._neighbour_affine(p, flow, found, low, nn)
             fits = (residual <= self.options["fallback_affine"]) & (residual < _AFFINE_GAIN * spread)
             guesses.append((affine, fits))
         refined = []
@@ -822,7 +823,7 @@ class DeepTracker:
         return out
 
     def _neighbour_flow(self, p: np.ndarray, flow: np.ndarray, trusted: np.ndarray, with_spread: bool = False,
-                        at: np.ndarray | None = None):
+                        at: np.ndarray | None = None, nn: np.ndarray | None = None):
         """Per point, the median ``flow`` of its ``neighbours`` nearest other trusted points ``(n, 2)``.
 
         Points with no other trusted point keep their own flow. At most ``neighbour_pool`` trusted
@@ -830,11 +831,12 @@ class DeepTracker:
         stays linear in the number of points. ``with_spread``: also return how far those neighbours'
         flows are from that median ``(n,)`` (the median over them of the larger coordinate's
         difference, px; infinite where fewer than 3 neighbours can agree). ``at``: only for the
-        points of these indices (the outputs have their length).
+        points of these indices (the outputs have their length). ``nn``: those neighbours, if known
+        (:meth:`_others` of the trusted points at ``at``).
         """
         at = np.arange(len(p)) if at is None else np.asarray(at)
         out, spread = flow[at].copy(), np.full(len(at), np.inf)
-        nn = self._others(p, np.flatnonzero(trusted), at, self.options["neighbours"])
+        nn = self._others(p, np.flatnonzero(trusted), at, self.options["neighbours"]) if nn is None else nn
         if nn.shape[1] < 1:
             return (out, spread) if with_spread else out
         near = flow[nn]  # (n, k, 2)
@@ -843,7 +845,8 @@ class DeepTracker:
             spread = np.median(np.abs(near - out[:, None]).max(2), axis=1)
         return (out, spread) if with_spread else out
 
-    def _neighbour_affine(self, p: np.ndarray, flow: np.ndarray, found: np.ndarray, at: np.ndarray):
+    def _neighbour_affine(self, p: np.ndarray, flow: np.ndarray, found: np.ndarray, at: np.ndarray,
+                          nn: np.ndarray | None = None):
         """Per point of index ``at``, the flow ``(n, 2)`` at the point of an affine motion fitted to the
         ``flow`` of its ``neighbours`` nearest other ``found`` points, and the median over them of its
         residual (larger coordinate, px; infinite where fewer than 5 neighbours are found, or where
@@ -851,10 +854,11 @@ class DeepTracker:
         neighbours gives).
 
         Least squares in the offsets from the point, with a ridge of :data:`_AFFINE_RIDGE` px^2 on the
-        linear part, so neighbours in a line give no gradient across it.
+        linear part, so neighbours in a line give no gradient across it. ``nn``: those neighbours, if
+        known (:meth:`_others` of the found points at ``at``).
         """
         out, residual = np.zeros((len(at), 2)), np.full(len(at), np.inf)
-        nn = self._others(p, np.flatnonzero(found), at, self.options["neighbours"])
+        nn = self._others(p, np.flatnonzero(found), at, self.options["neighbours"]) if nn is None else nn
         if nn.shape[1] < 5:
             return out, residual
         x = np.concatenate([p[nn] - p[at][:, None], np.ones(nn.shape + (1,))], 2)  # (n, k, 3)
