@@ -536,8 +536,9 @@ class DeepTracker:
         its own match, not found whatever its score. With ``fallback`` (and ``neighbours`` > 0), points
         not found whose score is under ``trust_threshold`` get the median motion of their
         ``neighbours`` nearest found points where those agree within ``fallback_spread``, or their
-        affine motion where it fits them within ``fallback_affine`` (where both do, the guess the
-        matcher's logit prefers; each refined by Lucas-Kanade where it agrees) and keep ``found``
+        affine motion where it fits them within ``fallback_affine``, clearly better than their median
+        (where both do, the guess the matcher's logit prefers; each refined by Lucas-Kanade where it
+        agrees) and keep ``found``
         False (a region's resized match and a point ``weak_check`` withdrew stay where they went).
         ``min_eigenvalues`` is accepted for callers that ask for ``min_eig``; it is always computed.
         Bad arguments raise :class:`~cvdeeppt.InputError`.
@@ -669,8 +670,8 @@ class DeepTracker:
         """Points not found whose own match scored under ``trust_threshold`` moved by the motion of their
         ``neighbours`` nearest found points: their median motion where they agree (``fallback_spread``)
         and their affine motion where it fits them (``fallback_affine``) clearly better than their median
-        (:data:`_AFFINE_GAIN`), each refined by Lucas-Kanade
-        (``fallback_levels``) where it agrees; where both apply, the guess with the higher matcher logit.
+        (:data:`_AFFINE_GAIN`), each refined by Lucas-Kanade (``fallback_levels``) where it agrees;
+        where both apply, the guess with the higher matcher logit.
         ``keep`` (bool per point): points left where they are."""
         low = np.flatnonzero((sc < self.options["trust_threshold"]) & ~found & (True if keep is None else ~keep))
         if len(low) == 0 or self.options["neighbours"] < 1 or found.sum() < 2:
