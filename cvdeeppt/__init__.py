@@ -1,5 +1,6 @@
 """cvdeeppt: the Deep-PT sparse point tracker as an OpenCV drop-in."""
 from .api import InputError, calcOpticalFlowDeep, goodFeaturesToTrackDeep
+from .model import DeepPT
 from .pipeline import PointTracker, Tracks
 from .plugin import SparseDeepOpticalFlow, install, installed, uninstall
 from .tracker import DEFAULTS, DeepTracker
@@ -9,6 +10,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "DEFAULTS",
+    "DeepPT",
     "DeepTracker",
     "InputError",
     "PointTracker",
