@@ -43,6 +43,8 @@ def main(argv=None) -> None:
                    help="dead-leaves base images (shapes filled with patches of the others) to add")
     p.add_argument("--blur-share", type=float, default=d.blur_share,
                    help="share of synthetic pairs smeared along their motion, often defocused or hazy")
+    p.add_argument("--layer-share", type=float, default=d.layer_share,
+                   help="share of synthetic pairs with a textured foreground layer moving on its own")
     args = p.parse_args(argv)
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                          if hasattr(args, f.name)})

@@ -231,6 +231,74 @@ def _paste_occluder(rng: np.random.Generator, img: np.ndarray, texture: np.ndarr
     return mask > 0
 
 
+def _polygon_alpha(rng: np.random.Generator, size: int, lo: float, hi: float) -> np.ndarray:
+    """Coverage in [0, 1] of a random polygon centred in ``[lo, hi]^2`` (drawn 4x finer, then averaged,
+    so its edge is anti-aliased as a rendered object's is)."""
+    centre = rng.uniform(lo, hi, 2)
+    n = int(rng.integers(3, 9))
+    radius = rng.uniform(12, 45)
+    ang = (np.arange(n) + rng.uniform(-0.3, 0.3, n)) * (2 * np.pi / n) + rng.uniform(0, 2 * np.pi)  # star-shaped
+    pts = centre + np.stack([np.cos(ang), np.sin(ang)], 1) * radius * rng.uniform(0.5, 1.0, (n, 1))
+    fine = np.zeros((4 * size, 4 * size), np.uint8)
+    cv2.fillPoly(fine, [np.round((pts + 0.5) * 4 - 0.5).astype(np.int32)], 255)
+    return cv2.resize(fine, (size, size), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+
+
+def _layer_motion(rng: np.random.Generator, centre: np.ndarray) -> np.ndarray:
+    """A similarity about ``centre`` (3x3): frame t position -> the layer's frame t+1 position, moving
+    independently of the background (rotation, scale change, a shift of up to 14 px per axis)."""
+    angle = np.deg2rad(rng.normal(0, 8))
+    scale = np.exp(rng.uniform(-0.15, 0.15))
+    shift = rng.uniform(-14, 14, 2)
+    ca, sa = np.cos(angle) * scale, np.sin(angle) * scale
+    m = np.array([[ca, -sa, 0], [sa, ca, 0], [0, 0, 1]])
+    t0 = np.array([[1, 0, -centre[0]], [0, 1, -centre[1]], [0, 0, 1]])
+    t1 = np.array([[1, 0, centre[0] + shift[0]], [0, 1, centre[1] + shift[1]], [0, 0, 1]])
+    return t1 @ m @ t0
+
+
+def _moving_layer(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.ndarray, bq: np.ndarray,
+                  texture: np.ndarray):
+    """Composite a textured polygon that moves on its own (a foreground object) over both frames.
+
+    The layer is a polygon in frame t+1, showing ``texture`` under a random similarity; in frame t it sits
+    where its own motion ``G`` (:func:`_layer_motion`) maps back from, so a frame-t pixel ``q`` on it has the
+    true position ``G(q)``. Returns the two frames, the truth map with the layer's pixels replaced, the
+    frame-t pixels on the layer (coverage over one half) and the frame-t+1 coverage over one half (the
+    background it hides).
+    """
+    size = bq.shape[0]
+    lo, hi = HALF_RF + RADIUS, size - HALF_RF - RADIUS - 1
+    alpha_t1 = _polygon_alpha(rng, size, lo, hi)
+    ys, xs = np.nonzero(alpha_t1 > 0.5)
+    if len(xs) == 0:
+        return frame_t, frame_t1, bq, np.zeros((size, size), bool), np.zeros((size, size), bool)
+    g = _layer_motion(rng, np.array([xs.mean(), ys.mean()]))
+    scale = np.exp(rng.uniform(np.log(0.5), 0.0))  # (not minified: a minified texture aliases)
+    angle = rng.uniform(-np.pi, np.pi)
+    th, tw = texture.shape
+    ca, sa = np.cos(angle) * scale, np.sin(angle) * scale
+    a = np.array([[ca, -sa, rng.uniform(0.3, 0.7) * tw], [sa, ca, rng.uniform(0.3, 0.7) * th], [0, 0, 1]])
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float64)
+    grid = np.stack([xs, ys, np.ones_like(xs)], -1)
+
+    def warp(img, m):  # img sampled at m applied to each pixel
+        mp = grid @ m.T
+        return cv2.remap(img, mp[..., 0].astype(np.float32), mp[..., 1].astype(np.float32), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REFLECT_101)
+
+    gain, bias = rng.uniform(0.6, 1.4), rng.uniform(-30, 30)
+    tex = np.clip(texture.astype(np.float32) * gain + bias, 0, 255)
+    layer_t1, layer_t = warp(tex, a), warp(tex, a @ g)
+    alpha_t = warp(alpha_t1, g)
+    frame_t1 = frame_t1 * (1 - alpha_t1) + layer_t1 * alpha_t1
+    frame_t = frame_t * (1 - alpha_t) + layer_t * alpha_t
+    on_t = alpha_t > 0.5
+    gq = grid @ g.T
+    bq = np.where(on_t[..., None], gq[..., :2], bq)
+    return frame_t, frame_t1, bq, on_t, alpha_t1 > 0.5
+
+
 def _highlights(rng: np.random.Generator, size: int) -> np.ndarray:
     """Specular highlights: an additive map in [0, 1] fixed in image coordinates."""
     spec = np.zeros((size, size), np.float32)
@@ -295,8 +363,12 @@ class SyntheticPairs(IterableDataset):
 
     def __init__(self, batch_pairs: int = 12, points: int = 128, size: int = 128, seed: int = 0,
                  start: int = 0, kitti: list | None = None, kitti_share: float = 0.5,
-                 clean: bool = False, strong_share: float = 0.0, leaves: int = 0, blur_share: float = 0.0) -> None:
+                 clean: bool = False, strong_share: float = 0.0, leaves: int = 0, blur_share: float = 0.0,
+                 layer_share: float = 0.0) -> None:
         super().__init__()
+        # pairs with a foreground layer moving on its own over the background (motion boundaries, both
+        # sides visible, the background it hides occluded)
+        self.layer_share = layer_share
         # pairs smeared in both frames along their own motion (a fast camera or object, as in rendered
         # or real video with a long exposure), some also defocused or seen through haze
         self.blur_share = blur_share
@@ -339,8 +411,13 @@ class SyntheticPairs(IterableDataset):
                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101).astype(np.float32)
         occluded_t1 = np.zeros((size, size), bool)
         covered_t = np.zeros((size, size), bool)
+        layer = None
+        if self.layer_share > 0 and rng.random() < self.layer_share:  # (no draw at 0: older streams unchanged)
+            frame_t, frame_t1, bq, on_layer, hidden = _moving_layer(rng, frame_t, frame_t1, bq,
+                                                                    bases[int(rng.integers(len(bases)))])
+            layer = on_layer, hidden
         if self.clean:
-            return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t)
+            return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t, layer)
         if rng.random() < 0.3:
             occluded_t1 = _paste_occluder(rng, frame_t1, bases[int(rng.integers(len(bases)))])
         if rng.random() < 0.15:
@@ -360,9 +437,9 @@ class SyntheticPairs(IterableDataset):
         if self.blur_share > 0 and rng.random() < self.blur_share:  # (no draw at 0: older streams unchanged)
             frame_t, frame_t1 = _motion_smear(rng, frame_t, frame_t1, bq)
         frame_t, frame_t1 = _photometric(rng, frame_t), _photometric(rng, frame_t1)
-        return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t)
+        return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t, layer)
 
-    def _queries(self, rng, bq, occluded_t1, covered_t):
+    def _queries(self, rng, bq, occluded_t1, covered_t, layer=None):
         """Query pixels whose whole window fits frame t+1's feature map, their truth and visibility."""
         size = self.size
         lo, hi = HALF_RF + RADIUS, size - HALF_RF - RADIUS - 1
@@ -370,8 +447,11 @@ class SyntheticPairs(IterableDataset):
         truth = bq[q[:, 1], q[:, 0]]
         ti = np.clip(np.round(truth).astype(int), 0, size - 1)
         # a point is occluded if the occluder covers its true position (dilated by 2 px)
-        occ = cv2.dilate(occluded_t1.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-        visible = ~occ[ti[:, 1], ti[:, 0]] & ~covered_t[q[:, 1], q[:, 0]]
+        dilate = lambda m: cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0  # noqa: E731
+        visible = ~dilate(occluded_t1)[ti[:, 1], ti[:, 0]] & ~covered_t[q[:, 1], q[:, 0]]
+        if layer is not None:  # a background point whose truth the moving layer hides (dilated by 2 px)
+            on_layer, hidden = layer
+            visible &= on_layer[q[:, 1], q[:, 0]] | ~dilate(hidden)[ti[:, 1], ti[:, 0]]
         return q, truth.astype(np.float32), visible
 
     def _real(self, rng: np.random.Generator):

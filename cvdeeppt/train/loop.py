@@ -43,6 +43,7 @@ class TrainConfig:
     strong_share: float = 0.0         # share of synthetic pairs with strong geometry, often dark or blurred
     leaves: int = 0                   # dead-leaves base images added to the bundled ones
     blur_share: float = 0.0           # share of synthetic pairs blurred along their motion (see SyntheticPairs)
+    layer_share: float = 0.0          # share of synthetic pairs with a foreground layer moving on its own
     extra: dict = field(default_factory=dict)
 
 
@@ -143,7 +144,8 @@ def train(cfg: TrainConfig) -> str:
         opt_state = None
         data = SyntheticPairs(cfg.batch_pairs, cfg.points, cfg.size, seed=cfg.seed * 1000 + stage,
                               start=state["step"], kitti=kitti, kitti_share=cfg.kitti_share,
-                              strong_share=cfg.strong_share, leaves=cfg.leaves, blur_share=cfg.blur_share)
+                              strong_share=cfg.strong_share, leaves=cfg.leaves, blur_share=cfg.blur_share,
+                              layer_share=cfg.layer_share)
         loader = DataLoader(data, batch_size=None, num_workers=cfg.workers,
                             persistent_workers=False, prefetch_factor=4 if cfg.workers else None)
         total, budget = cfg.steps[stage - 1], cfg.minutes[stage - 1] * 60
