@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from cvdeeppt.model import RADIUS
-from cvdeeppt.train.data import (HALF_RF, SyntheticPairs, _motion_blur, _motion_smear, base_images, kitti_pairs,
-                                 read_kitti_flow)
+from cvdeeppt.train.data import (HALF_RF, SyntheticPairs, _motion_blur, _motion_smear, _moving_layer, base_images,
+                                 kitti_pairs, read_kitti_flow)
 
 pytest.importorskip("skimage")
 
@@ -146,3 +146,42 @@ def test_blur_share_smooths_the_frames():
         return dx + (frames[..., 1:, :] - frames[..., :-1, :]).abs().mean()
 
     assert sharpness(blurred.frame_t) < 0.8 * sharpness(plain.frame_t)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_moving_layer_truth_is_its_own_motion(seed):
+    size = 128
+    rng = np.random.default_rng(seed)
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
+    bq = np.stack([xs + 3, ys - 2], -1)  # the background moves by (3, -2)
+    flat = np.full((size, size), 60, np.float32)  # a flat background: only the layer has texture
+    texture = base_images(0)[int(rng.integers(20))]
+    ft, ft1, truth, on_layer, hidden = _moving_layer(rng, flat, flat.copy(), bq, texture)
+    assert (flat == 60).all() and on_layer.sum() > 100 and hidden.sum() > 100
+    q = np.argwhere(on_layer)[:, ::-1]
+    t = truth[q[:, 1], q[:, 0]].astype(np.float32)
+    sampled = cv2.remap(ft1, t[:, 0:1], t[:, 1:2], cv2.INTER_LINEAR).ravel()
+    assert np.median(np.abs(sampled - ft[q[:, 1], q[:, 0]])) < 2.0  # grey levels: it is the layer's position
+    moved = t - bq[q[:, 1], q[:, 0]]
+    assert np.median(np.abs(moved).max(1)) > 0.5  # ... which is not the background's motion
+    off = ~on_layer
+    assert np.array_equal(truth[off], bq[off])  # the background keeps its truth
+    # the layer sits where its frame-t+1 coverage maps back: as many pixels, up to its scale change
+    assert 0.6 < on_layer.sum() / hidden.sum() < 1.6
+
+
+def test_layer_share_hides_the_background_behind_the_layer():
+    plain = SyntheticPairs(batch_pairs=8, points=256, seed=4, clean=True).batch(0)
+    layered = SyntheticPairs(batch_pairs=8, points=256, seed=4, clean=True, layer_share=1.0).batch(0)
+    assert plain.visible.all()  # clean pairs have no occluder
+    assert 0.02 < 1 - layered.visible.float().mean() < 0.5  # background points whose truth the layer covers
+    errs = []
+    for i in range(8):
+        j, im = layered.frame_t[i, 0].numpy(), layered.frame_t1[i, 0].numpy()
+        q, t, v = layered.query[i].numpy(), layered.truth[i].numpy(), layered.visible[i].numpy()
+        sampled = cv2.remap(im, t[v, 0:1], t[v, 1:2], cv2.INTER_LINEAR).ravel()
+        errs.append(np.abs(sampled - j[q[v, 1], q[v, 0]]))
+    assert np.median(np.concatenate(errs)) < 2.0  # visible points still match at their truth
+    # and a share of 0 draws nothing: the stream of older runs is unchanged
+    again = SyntheticPairs(batch_pairs=8, points=256, seed=4, clean=True, layer_share=0.0).batch(0)
+    assert torch.equal(again.frame_t, plain.frame_t) and torch.equal(again.truth, plain.truth)
