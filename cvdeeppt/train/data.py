@@ -5,6 +5,8 @@ procedural textures): frame t+1 ``I(p) = base(A p)`` and frame t ``J(q) = base(A
 ``A`` is a random similarity (crop scale, rotation, position) and ``B`` a homography plus a smooth
 deformation. The true position in frame t+1 of a query pixel ``q`` of frame t is therefore exactly
 ``B(q)``; both frames are sampled straight from the base image, so neither is interpolated twice.
+A moving layer (``layer_share``) composites a textured polygon with its own motion ``G`` over both
+frames: a pixel ``q`` of frame t on it has the true position ``G(q)``.
 Occluders are pasted into either frame, specular highlights are painted at the same image position in
 both frames (they do not move with the surface), and each frame gets its own photometric change,
 blur, motion blur, plasma shading, noise and JPEG (kornia).
@@ -270,10 +272,10 @@ def _moving_layer(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.nd
     size = bq.shape[0]
     lo, hi = HALF_RF + RADIUS, size - HALF_RF - RADIUS - 1
     alpha_t1 = _polygon_alpha(rng, size, lo, hi)
-    ys, xs = np.nonzero(alpha_t1 > 0.5)
-    if len(xs) == 0:
+    rows, cols = np.nonzero(alpha_t1 > 0.5)
+    if len(cols) == 0:
         return frame_t, frame_t1, bq, np.zeros((size, size), bool), np.zeros((size, size), bool)
-    g = _layer_motion(rng, np.array([xs.mean(), ys.mean()]))
+    g = _layer_motion(rng, np.array([cols.mean(), rows.mean()]))
     scale = np.exp(rng.uniform(np.log(0.5), 0.0))  # (not minified: a minified texture aliases)
     angle = rng.uniform(-np.pi, np.pi)
     th, tw = texture.shape
@@ -411,7 +413,7 @@ class SyntheticPairs(IterableDataset):
                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101).astype(np.float32)
         occluded_t1 = np.zeros((size, size), bool)
         covered_t = np.zeros((size, size), bool)
-        layer = None
+        layer, background = None, bq  # (the background's truth: what a smear along the camera's motion follows)
         if self.layer_share > 0 and rng.random() < self.layer_share:  # (no draw at 0: older streams unchanged)
             frame_t, frame_t1, bq, on_layer, hidden = _moving_layer(rng, frame_t, frame_t1, bq,
                                                                     bases[int(rng.integers(len(bases)))])
@@ -435,7 +437,7 @@ class SyntheticPairs(IterableDataset):
             length, angle = rng.uniform(4, 16), rng.uniform(0, 180)
             frame_t, frame_t1 = _smear_pair(rng, (frame_t, frame_t1), length, angle)
         if self.blur_share > 0 and rng.random() < self.blur_share:  # (no draw at 0: older streams unchanged)
-            frame_t, frame_t1 = _motion_smear(rng, frame_t, frame_t1, bq)
+            frame_t, frame_t1 = _motion_smear(rng, frame_t, frame_t1, background)
         frame_t, frame_t1 = _photometric(rng, frame_t), _photometric(rng, frame_t1)
         return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t, layer)
 
@@ -447,7 +449,10 @@ class SyntheticPairs(IterableDataset):
         truth = bq[q[:, 1], q[:, 0]]
         ti = np.clip(np.round(truth).astype(int), 0, size - 1)
         # a point is occluded if the occluder covers its true position (dilated by 2 px)
-        dilate = lambda m: cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0  # noqa: E731
+
+        def dilate(mask):
+            return cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+
         visible = ~dilate(occluded_t1)[ti[:, 1], ti[:, 0]] & ~covered_t[q[:, 1], q[:, 0]]
         if layer is not None:  # a background point whose truth the moving layer hides (dilated by 2 px)
             on_layer, hidden = layer

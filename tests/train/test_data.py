@@ -10,6 +10,9 @@ from cvdeeppt.train.data import (HALF_RF, SyntheticPairs, _motion_blur, _motion_
 
 pytest.importorskip("skimage")
 
+# SyntheticPairs(batch_pairs=2, points=4, seed=4, clean=True).batch(0).query at commit 1f2a159
+QUERIES_AT_1F2A159 = [[[36, 94], [48, 44], [99, 32], [29, 85]], [[55, 67], [97, 89], [31, 52], [39, 82]]]
+
 
 @pytest.mark.parametrize("strong_share, leaves", [(0.0, 0), (1.0, 0), (0.0, 40)])
 def test_truth_is_exact_on_clean_pairs(strong_share, leaves):
@@ -182,6 +185,31 @@ def test_layer_share_hides_the_background_behind_the_layer():
         sampled = cv2.remap(im, t[v, 0:1], t[v, 1:2], cv2.INTER_LINEAR).ravel()
         errs.append(np.abs(sampled - j[q[v, 1], q[v, 0]]))
     assert np.median(np.concatenate(errs)) < 2.0  # visible points still match at their truth
-    # and a share of 0 draws nothing: the stream of older runs is unchanged
-    again = SyntheticPairs(batch_pairs=8, points=256, seed=4, clean=True, layer_share=0.0).batch(0)
-    assert torch.equal(again.frame_t, plain.frame_t) and torch.equal(again.truth, plain.truth)
+
+
+def test_layer_share_zero_draws_nothing():
+    # the query pixels are the stream's last draws of a clean pair: one more draw (a layer_share test at 0)
+    # would change them. Values taken at commit 1f2a159, before the layer existed.
+    b = SyntheticPairs(batch_pairs=2, points=4, seed=4, clean=True).batch(0)
+    assert b.query.tolist() == QUERIES_AT_1F2A159
+
+
+def test_queries_hide_the_background_under_the_layer_not_the_layer():
+    size, n = 128, 4000
+    ds = SyntheticPairs(points=n, size=size)
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float64)
+    bq = np.stack([xs + 10, ys], -1)  # everything moves 10 px right
+    on_layer = np.zeros((size, size), bool)
+    on_layer[30:60, 60:80] = True  # frame t: the layer's pixels (their truth lands in `hidden`)
+    hidden = np.zeros((size, size), bool)
+    hidden[30:60, 70:90] = True  # frame t+1: what the layer covers
+    none = np.zeros((size, size), bool)
+    q, truth, visible = ds._queries(np.random.default_rng(0), bq, none, none, (on_layer, hidden))
+    x, y = q[:, 0], q[:, 1]
+    layer = on_layer[y, x]
+    assert visible[layer].all() and layer.sum() > 50  # the layer's own points stay visible
+    # a background point is hidden where its truth (x + 10) lands within 2 px of the covered block
+    behind = ~layer & (y >= 28) & (y <= 61) & (x + 10 >= 68) & (x + 10 <= 91)
+    assert behind.sum() > 50 and np.array_equal(visible, ~behind)
+    # without a layer, the same points are all visible
+    assert ds._queries(np.random.default_rng(0), bq, none, none)[2].all()
