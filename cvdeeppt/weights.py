@@ -15,7 +15,7 @@ __all__ = ["MODEL_CARDS", "WEIGHTS", "WeightsError", "load_pretrained", "weights
 # name -> (file in cvdeeppt/weights/, sha256 of that file). Each model's card (MODEL_CARDS) states the
 # same values.
 WEIGHTS: dict[str, tuple[str, str]] = {
-    "deeppt": ("deeppt.pt", "5f6e6b791d4097d81fd54291cb95089cf372d3fb8e31af6041d62e07593c9e91"),
+    "deeppt": ("deeppt.pt", "7ed567046ab3bb59b8b94c71a116eb05eb5bbba3eb8a34a7b96ebf2891f4bc0f"),
     "deeppt_fast": ("deeppt_fast.pt", "8592b7bcd15dda3994e03047e89f898ce280a1b009dcaf053449306f7820b61c"),
 }
 MODEL_CARDS = {"deeppt": "MODEL_CARD.md", "deeppt_fast": "MODEL_CARD_deeppt_fast.md"}  # in cvdeeppt/weights/
