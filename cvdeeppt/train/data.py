@@ -448,11 +448,10 @@ class SyntheticPairs(IterableDataset):
         q = rng.integers(lo, hi + 1, (self.points, 2))
         truth = bq[q[:, 1], q[:, 0]]
         ti = np.clip(np.round(truth).astype(int), 0, size - 1)
-        # a point is occluded if the occluder covers its true position (dilated by 2 px)
-
         def dilate(mask):
             return cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
 
+        # a point is occluded if the occluder covers its true position (dilated by 2 px)
         visible = ~dilate(occluded_t1)[ti[:, 1], ti[:, 0]] & ~covered_t[q[:, 1], q[:, 0]]
         if layer is not None:  # a background point whose truth the moving layer hides (dilated by 2 px)
             on_layer, hidden = layer
