@@ -153,6 +153,9 @@ _AFFINE_MAX_GRADIENT = 1.0
 # ... and how much better than their median it must explain the neighbours' motions: its residual under this
 # share of their spread (else, as under a plain shift, it only extrapolates their errors; among 0.25, 0.5, 1)
 _AFFINE_GAIN = 0.5
+# px added to a candidate neighbour's distance per unit of its point index: breaks exact ties (float64
+# distances; 10 million points add at most 1e-5 px)
+_TIE_BREAK = 1e-12
 
 
 def _check_options(options: dict) -> None:
@@ -819,6 +822,9 @@ class DeepTracker:
         for a in range(0, len(at), rows):
             block = at[a:a + rows]
             d = torch.cdist(torch.from_numpy(p[block]), cand)
+            # equal distances (corners on the pixel grid) go to the lower point index, whatever else is a
+            # candidate: a point's neighbours do not change with other points' status
+            d += torch.from_numpy(pool * _TIE_BREAK)
             d.masked_fill_(torch.from_numpy(block[:, None] == pool[None, :]), float("inf"))  # not its own neighbour
             out[a:a + rows] = pool[d.topk(k, largest=False).indices.numpy()]
         return out

@@ -644,3 +644,14 @@ def test_track_fuzz(tracker, h, w, n, dtype, scale, level):
     assert r.found.shape == (n,) and r.found.dtype == bool and r.score.shape == (n,)
     for x, c in zip((a, b, pts), copies):
         np.testing.assert_array_equal(x, c)
+
+
+def test_equally_near_neighbours_go_to_the_lower_point_index_whatever_the_other_candidates():
+    tracker = DeepTracker()
+    # point 0 at the centre; points 1-4 (shuffled) all 1 px from it; points 5-12 farther
+    ring = np.array([[0, 1], [1, 0], [0, -1], [-1, 0]], np.float64)
+    far = np.random.default_rng(0).uniform(5, 50, (8, 2))
+    p = np.concatenate([[[10, 10]], 10 + ring, 10 + far])
+    for pool in (np.arange(13), np.arange(1, 5), np.array([0, 2, 3, 4, 7, 9]), np.array([3, 4, 5, 6, 11, 12])):
+        tied = [i for i in pool if 1 <= i <= 4]
+        np.testing.assert_array_equal(tracker._others(p, pool, np.array([0]), 2)[0], tied[:2])
