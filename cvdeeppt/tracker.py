@@ -818,13 +818,14 @@ class DeepTracker:
         if k == 0:
             return out
         cand = torch.from_numpy(p[pool])
+        # equal distances (corners on the pixel grid) go to the lower point index, whatever else is a
+        # candidate: a point's neighbours do not change with other points' status
+        tie = torch.from_numpy(pool * _TIE_BREAK)
         rows = max(1, (1 << 22) // len(pool))
         for a in range(0, len(at), rows):
             block = at[a:a + rows]
             d = torch.cdist(torch.from_numpy(p[block]), cand)
-            # equal distances (corners on the pixel grid) go to the lower point index, whatever else is a
-            # candidate: a point's neighbours do not change with other points' status
-            d += torch.from_numpy(pool * _TIE_BREAK)
+            d += tie
             d.masked_fill_(torch.from_numpy(block[:, None] == pool[None, :]), float("inf"))  # not its own neighbour
             out[a:a + rows] = pool[d.topk(k, largest=False).indices.numpy()]
         return out
