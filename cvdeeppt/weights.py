@@ -16,7 +16,7 @@ __all__ = ["MODEL_CARDS", "WEIGHTS", "WeightsError", "load_pretrained", "weights
 # same values.
 WEIGHTS: dict[str, tuple[str, str]] = {
     "deeppt": ("deeppt.pt", "7ed567046ab3bb59b8b94c71a116eb05eb5bbba3eb8a34a7b96ebf2891f4bc0f"),
-    "deeppt_fast": ("deeppt_fast.pt", "10273dd4d9cd3c6974cdcb1bc603affa5b01675e7104ab09326c5b19889099e3"),
+    "deeppt_fast": ("deeppt_fast.pt", "15c5fdcfbd53bfb79f4d795f70bb81760683eb67abf7b8fb249bad3df19fbc5c"),
 }
 MODEL_CARDS = {"deeppt": "MODEL_CARD.md", "deeppt_fast": "MODEL_CARD_deeppt_fast.md"}  # in cvdeeppt/weights/
 

@@ -43,8 +43,9 @@ def _acc(results, name):
 
 @_xfail({
     ("deep", "sintel_final"): "measured deep 75.9/87.3 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep_fast", "sintel_clean"): "measured deep_fast 77.5/82.9 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep_fast", "sintel_final"): "measured deep_fast 75.9/87.3 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_fast", "sintel_clean"):
+        "measured deep_fast 79.07/87.1 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_fast", "sintel_final"): "measured deep_fast 75.9/87.1 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
     ("deep_mixed", "sintel_final"):
         "measured deep_mixed 75.6/86.8 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
