@@ -45,6 +45,8 @@ def main(argv=None) -> None:
                    help="share of synthetic pairs smeared along their motion, often defocused or hazy")
     p.add_argument("--layer-share", type=float, default=d.layer_share,
                    help="share of synthetic pairs with a textured foreground layer moving on its own")
+    p.add_argument("--flow-blur-share", type=float, default=d.flow_blur_share,
+                   help="share of synthetic pairs blurred pixel by pixel along their own true motion")
     args = p.parse_args(argv)
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                          if hasattr(args, f.name)})

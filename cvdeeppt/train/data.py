@@ -6,7 +6,8 @@ procedural textures): frame t+1 ``I(p) = base(A p)`` and frame t ``J(q) = base(A
 deformation. The true position in frame t+1 of a query pixel ``q`` of frame t is therefore exactly
 ``B(q)``; both frames are sampled straight from the base image, so neither is interpolated twice.
 A moving layer (``layer_share``) composites a textured polygon with its own motion ``G`` over both
-frames: a pixel ``q`` of frame t on it has the true position ``G(q)``.
+frames: a pixel ``q`` of frame t on it has the true position ``G(q)``. A flow blur (``flow_blur_share``)
+smears each pixel of both frames along its own true motion.
 Occluders are pasted into either frame, specular highlights are painted at the same image position in
 both frames (they do not move with the surface), and each frame gets its own photometric change,
 blur, motion blur, plasma shading, noise and JPEG (kornia).
@@ -346,6 +347,37 @@ def _motion_smear(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.nd
     return out[0], out[1]
 
 
+def _flow_blur(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.ndarray, bq: np.ndarray,
+               taps: int = 9, max_length: float = 20.0):
+    """Both frames motion-blurred pixel by pixel along their own true motion (``bq``: the truth map, frame
+    t pixel -> frame t+1 position), as a renderer's shutter blurs each object by its own motion: a layer
+    moving on its own by its motion, the background by its. Each pixel averages ``taps`` samples along a
+    centred segment of its motion times a shutter fraction (0.3 to 1, jittered per frame), at most
+    ``max_length`` px. Frame t+1's motion at a pixel is frame t's at the point that lands there (a fixed
+    point of three steps; approximate next to motion boundaries)."""
+    size = bq.shape[0]
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
+    grid = np.stack([xs, ys], -1)
+    flow_t = (bq - grid).astype(np.float32)
+    flow_t1 = flow_t.copy()
+    for _ in range(3):
+        at = grid - flow_t1
+        flow_t1 = cv2.remap(flow_t, at[..., 0], at[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    shutter = rng.uniform(0.3, 1.0)
+    out = []
+    for frame, flow in ((frame_t, flow_t), (frame_t1, flow_t1)):
+        seg = flow * np.float32(shutter * np.exp(rng.normal(0, 0.15)))
+        length = np.linalg.norm(seg, axis=-1, keepdims=True)
+        seg *= np.minimum(1.0, max_length / np.maximum(length, 1e-6)).astype(np.float32)
+        acc = np.zeros_like(frame, dtype=np.float32)
+        for t in np.linspace(-0.5, 0.5, taps, dtype=np.float32):
+            at = grid + t * seg
+            acc += cv2.remap(frame.astype(np.float32), at[..., 0], at[..., 1], cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REFLECT_101)
+        out.append(acc / taps)
+    return out[0], out[1]
+
+
 def _photometric(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     img = img.astype(np.float32)
     gamma = np.exp(rng.normal(0, 0.2))
@@ -366,8 +398,11 @@ class SyntheticPairs(IterableDataset):
     def __init__(self, batch_pairs: int = 12, points: int = 128, size: int = 128, seed: int = 0,
                  start: int = 0, kitti: list | None = None, kitti_share: float = 0.5,
                  clean: bool = False, strong_share: float = 0.0, leaves: int = 0, blur_share: float = 0.0,
-                 layer_share: float = 0.0) -> None:
+                 layer_share: float = 0.0, flow_blur_share: float = 0.0) -> None:
         super().__init__()
+        # pairs blurred pixel by pixel along their own true motion (a moving layer by its own, the
+        # background by its), as a rendered shutter blurs each object by its motion
+        self.flow_blur_share = flow_blur_share
         # pairs with a foreground layer moving on its own over the background (motion boundaries, both
         # sides visible, the background it hides occluded)
         self.layer_share = layer_share
@@ -438,6 +473,8 @@ class SyntheticPairs(IterableDataset):
             frame_t, frame_t1 = _smear_pair(rng, (frame_t, frame_t1), length, angle)
         if self.blur_share > 0 and rng.random() < self.blur_share:  # (no draw at 0: older streams unchanged)
             frame_t, frame_t1 = _motion_smear(rng, frame_t, frame_t1, background)
+        if self.flow_blur_share > 0 and rng.random() < self.flow_blur_share:  # (no draw at 0: streams unchanged)
+            frame_t, frame_t1 = _flow_blur(rng, frame_t, frame_t1, bq)
         frame_t, frame_t1 = _photometric(rng, frame_t), _photometric(rng, frame_t1)
         return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t, layer)
 

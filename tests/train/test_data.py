@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from cvdeeppt.model import RADIUS
-from cvdeeppt.train.data import (HALF_RF, SyntheticPairs, _motion_blur, _motion_smear, _moving_layer, base_images,
-                                 kitti_pairs, read_kitti_flow)
+from cvdeeppt.train.data import (HALF_RF, SyntheticPairs, _flow_blur, _motion_blur, _motion_smear, _moving_layer,
+                                 base_images, kitti_pairs, read_kitti_flow)
 
 pytest.importorskip("skimage")
 
@@ -143,12 +143,13 @@ def test_motion_smear_blurs_along_the_pairs_motion(flow, seed):
 def test_blur_share_smooths_the_frames():
     plain = SyntheticPairs(batch_pairs=8, points=16, seed=2).batch(0)
     blurred = SyntheticPairs(batch_pairs=8, points=16, seed=2, blur_share=1.0).batch(0)
+    assert _sharpness(blurred.frame_t) < 0.8 * _sharpness(plain.frame_t)
 
-    def sharpness(frames):
-        dx = (frames[..., 1:] - frames[..., :-1]).abs().mean()
-        return dx + (frames[..., 1:, :] - frames[..., :-1, :]).abs().mean()
 
-    assert sharpness(blurred.frame_t) < 0.8 * sharpness(plain.frame_t)
+def _sharpness(frames):
+    """Mean absolute difference of neighbouring pixels, across and down."""
+    dx = (frames[..., 1:] - frames[..., :-1]).abs().mean()
+    return dx + (frames[..., 1:, :] - frames[..., :-1, :]).abs().mean()
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -213,3 +214,32 @@ def test_queries_hide_the_background_under_the_layer_not_the_layer():
     assert behind.sum() > 50 and np.array_equal(visible, ~behind)
     # without a layer, the same points are all visible
     assert ds._queries(np.random.default_rng(0), bq, none, none)[2].all()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_flow_blur_smears_each_pixel_along_its_own_motion(seed):
+    size = 64
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
+    bq = np.stack([xs, ys], -1)
+    bq[:, 32:] += (0.0, 12.0)  # the right half moves down by 12 px, the left half stands still
+    frame = np.zeros((size, size), np.float32)
+    frame[20, 12] = frame[20, 48] = 100.0  # a dot on each half
+    frame_t1 = frame.copy()
+    frame_t1[20, 48], frame_t1[32, 48] = 0.0, 100.0  # the right dot where it went
+    before = frame.copy(), frame_t1.copy()
+    out_t, out_t1 = _flow_blur(np.random.default_rng(seed), frame, frame_t1, bq)
+    for out, dot in ((out_t, (20, 48)), (out_t1, (32, 48))):
+        assert out[20, 12] == pytest.approx(100.0)  # still: sharp
+        column, row = out[:, 48], out[dot[0], 40:57]
+        assert column.max() < 60 and (column > 1).sum() >= 3  # smeared along y over several pixels
+        assert (row > 1).sum() == 1  # not across
+        assert out.sum() == pytest.approx(200.0, rel=0.02)  # blur moves light, it does not add any
+    assert all((a == b).all() for a, b in zip(before, (frame, frame_t1)))  # the inputs are left alone
+
+
+def test_flow_blur_share_smooths_the_frames_and_zero_draws_nothing():
+    plain = SyntheticPairs(batch_pairs=8, points=16, seed=2).batch(0)
+    assert (SyntheticPairs(batch_pairs=8, points=16, seed=2, flow_blur_share=0.0).batch(0).frame_t
+            == plain.frame_t).all()
+    blurred = SyntheticPairs(batch_pairs=8, points=16, seed=2, flow_blur_share=1.0).batch(0)
+    assert _sharpness(blurred.frame_t) < 0.9 * _sharpness(plain.frame_t)
