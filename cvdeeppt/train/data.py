@@ -369,11 +369,11 @@ def _flow_blur(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.ndarr
         seg = flow * np.float32(shutter * np.exp(rng.normal(0, 0.15)))
         length = np.linalg.norm(seg, axis=-1, keepdims=True)
         seg *= np.minimum(1.0, max_length / np.maximum(length, 1e-6)).astype(np.float32)
-        acc = np.zeros_like(frame, dtype=np.float32)
+        frame = frame.astype(np.float32)
+        acc = np.zeros_like(frame)
         for t in np.linspace(-0.5, 0.5, taps, dtype=np.float32):
             at = grid + t * seg
-            acc += cv2.remap(frame.astype(np.float32), at[..., 0], at[..., 1], cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REFLECT_101)
+            acc += cv2.remap(frame, at[..., 0], at[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
         out.append(acc / taps)
     return out[0], out[1]
 
