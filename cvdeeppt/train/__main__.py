@@ -47,6 +47,8 @@ def main(argv=None) -> None:
                    help="share of synthetic pairs with a textured foreground layer moving on its own")
     p.add_argument("--flow-blur-share", type=float, default=d.flow_blur_share,
                    help="share of synthetic pairs blurred pixel by pixel along their own true motion")
+    p.add_argument("--boundary-share", type=float, default=d.boundary_share,
+                   help="share of a layered pair's query points drawn within 9 px of the moving layer's edge")
     args = p.parse_args(argv)
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                          if hasattr(args, f.name)})

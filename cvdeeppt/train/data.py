@@ -302,6 +302,13 @@ def _moving_layer(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.nd
     return frame_t, frame_t1, bq, on_t, alpha_t1 > 0.5
 
 
+def _edge_band(mask: np.ndarray, radius: int) -> np.ndarray:
+    """Pixels within ``radius`` px (larger coordinate) of the edge of ``mask``, on either side."""
+    m = mask.astype(np.uint8)
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    return (cv2.dilate(m, k) > 0) & ~(cv2.erode(m, k, borderType=cv2.BORDER_REPLICATE) > 0)
+
+
 def _highlights(rng: np.random.Generator, size: int) -> np.ndarray:
     """Specular highlights: an additive map in [0, 1] fixed in image coordinates."""
     spec = np.zeros((size, size), np.float32)
@@ -398,8 +405,12 @@ class SyntheticPairs(IterableDataset):
     def __init__(self, batch_pairs: int = 12, points: int = 128, size: int = 128, seed: int = 0,
                  start: int = 0, kitti: list | None = None, kitti_share: float = 0.5,
                  clean: bool = False, strong_share: float = 0.0, leaves: int = 0, blur_share: float = 0.0,
-                 layer_share: float = 0.0, flow_blur_share: float = 0.0) -> None:
+                 layer_share: float = 0.0, flow_blur_share: float = 0.0, boundary_share: float = 0.0) -> None:
         super().__init__()
+        # of a layered pair's query points, this share is drawn within HALF_RF px of the layer's edge in
+        # frame t (the receptive field holds both motions), where the points of rendered scenes with
+        # moving figures gather and most of their misses are
+        self.boundary_share = boundary_share
         # pairs blurred pixel by pixel along their own true motion (a moving layer by its own, the
         # background by its), as a rendered shutter blurs each object by its motion
         self.flow_blur_share = flow_blur_share
@@ -483,6 +494,13 @@ class SyntheticPairs(IterableDataset):
         size = self.size
         lo, hi = HALF_RF + RADIUS, size - HALF_RF - RADIUS - 1
         q = rng.integers(lo, hi + 1, (self.points, 2))
+        if layer is not None and self.boundary_share > 0:  # (no draw at 0: older streams unchanged)
+            band = _edge_band(layer[0], HALF_RF)
+            band[:lo], band[hi + 1:], band[:, :lo], band[:, hi + 1:] = False, False, False, False
+            cand = np.argwhere(band)
+            if len(cand):
+                k = int(rng.binomial(self.points, self.boundary_share))
+                q[:k] = cand[rng.integers(len(cand), size=k)][:, ::-1]
         truth = bq[q[:, 1], q[:, 0]]
         ti = np.clip(np.round(truth).astype(int), 0, size - 1)
         def dilate(mask):

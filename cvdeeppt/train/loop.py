@@ -45,6 +45,7 @@ class TrainConfig:
     blur_share: float = 0.0           # share of synthetic pairs blurred along their motion (see SyntheticPairs)
     layer_share: float = 0.0          # share of synthetic pairs with a foreground layer moving on its own
     flow_blur_share: float = 0.0      # share of synthetic pairs blurred pixel by pixel along their true motion
+    boundary_share: float = 0.0       # share of a layered pair's query points drawn near the layer's edge
     extra: dict = field(default_factory=dict)
 
 
@@ -146,7 +147,8 @@ def train(cfg: TrainConfig) -> str:
         data = SyntheticPairs(cfg.batch_pairs, cfg.points, cfg.size, seed=cfg.seed * 1000 + stage,
                               start=state["step"], kitti=kitti, kitti_share=cfg.kitti_share,
                               strong_share=cfg.strong_share, leaves=cfg.leaves, blur_share=cfg.blur_share,
-                              layer_share=cfg.layer_share, flow_blur_share=cfg.flow_blur_share)
+                              layer_share=cfg.layer_share, flow_blur_share=cfg.flow_blur_share,
+                              boundary_share=cfg.boundary_share)
         loader = DataLoader(data, batch_size=None, num_workers=cfg.workers,
                             persistent_workers=False, prefetch_factor=4 if cfg.workers else None)
         total, budget = cfg.steps[stage - 1], cfg.minutes[stage - 1] * 60

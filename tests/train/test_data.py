@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from cvdeeppt.model import RADIUS
-from cvdeeppt.train.data import (HALF_RF, SyntheticPairs, _flow_blur, _motion_blur, _motion_smear, _moving_layer,
-                                 base_images, kitti_pairs, read_kitti_flow)
+from cvdeeppt.train.data import (HALF_RF, SyntheticPairs, _edge_band, _flow_blur, _motion_blur, _motion_smear,
+                                 _moving_layer, base_images, kitti_pairs, read_kitti_flow)
 
 pytest.importorskip("skimage")
 
@@ -214,6 +214,46 @@ def test_queries_hide_the_background_under_the_layer_not_the_layer():
     assert behind.sum() > 50 and np.array_equal(visible, ~behind)
     # without a layer, the same points are all visible
     assert ds._queries(np.random.default_rng(0), bq, none, none)[2].all()
+
+
+def test_edge_band_holds_the_pixels_near_the_edge_on_both_sides():
+    mask = np.zeros((64, 64), bool)
+    mask[20:40, 10:50] = True  # rows 20..39, columns 10..49
+    band = _edge_band(mask, 3)
+    ys, xs = np.nonzero(band)
+    # larger-coordinate distance to the rectangle's edge (inside or out) at most 3
+    inside = mask[ys, xs]
+    d_in = np.minimum.reduce([ys - 20, 39 - ys, xs - 10, 49 - xs]) + 1
+    d_out = np.maximum(np.maximum(20 - ys, ys - 39), np.maximum(10 - xs, xs - 49))
+    assert (np.where(inside, d_in, d_out) <= 3).all()
+    assert band[20, 30] and band[22, 30] and band[17, 30] and not band[23, 30] and not band[16, 30]
+    assert not band[30, 30] and not band[5, 5]
+    assert not _edge_band(np.ones((32, 32), bool), 3).any()  # the frame's border is no edge
+
+
+def test_boundary_share_draws_queries_at_the_layer_edge_and_zero_draws_nothing():
+    size, n = 128, 2000
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float64)
+    bq = np.stack([xs + 10, ys], -1)
+    on_layer = np.zeros((size, size), bool)
+    on_layer[40:80, 50:90] = True
+    none = np.zeros((size, size), bool)
+    near = _edge_band(on_layer, HALF_RF)
+    q, _, _ = SyntheticPairs(points=n, boundary_share=1.0)._queries(np.random.default_rng(1), bq, none, none,
+                                                                   (on_layer, none))
+    lo, hi = HALF_RF + RADIUS, size - HALF_RF - RADIUS - 1
+    assert near[q[:, 1], q[:, 0]].all()
+    assert on_layer[q[:, 1], q[:, 0]].mean() == pytest.approx(on_layer[near].mean(), abs=0.05)  # both sides
+    q, _, _ = SyntheticPairs(points=n, boundary_share=0.5)._queries(np.random.default_rng(1), bq, none, none,
+                                                                   (on_layer, none))
+    uniform = near[lo:hi + 1, lo:hi + 1].mean()  # the band's share of a uniform draw (about half here)
+    assert near[q[:, 1], q[:, 0]].mean() == pytest.approx(0.5 + 0.5 * uniform, abs=0.05)
+    # at 0 (and without a layer, whatever the share) the queries are the uniform draw and nothing more
+    for share, layer in ((0.0, (on_layer, none)), (1.0, None)):
+        rng, ref = np.random.default_rng(2), np.random.default_rng(2)
+        q, _, _ = SyntheticPairs(points=n, boundary_share=share)._queries(rng, bq, none, none, layer)
+        assert (q == ref.integers(lo, hi + 1, (n, 2))).all()
+        assert rng.random() == ref.random()
 
 
 @pytest.mark.parametrize("seed", range(4))
