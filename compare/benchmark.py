@@ -13,7 +13,7 @@ from .datasets.base import Dataset, HomographySample
 from .datasets.io import DatasetError
 from .methods import METHOD_NAMES, MethodUnavailable, get_method, to_gray
 from .metrics import backprojection_error, endpoint_error, flow_summary, mis_summary, track_summary
-from .protocols import run_flow_pair, run_homography_pair, run_tracks
+from .protocols import MOTION_JUMP, run_flow_pair, run_homography_pair, run_tracks
 
 __all__ = ["DatasetResult", "Qualitative", "load_methods", "evaluate", "pair_rng"]
 
@@ -111,6 +111,8 @@ def _flow_like(ds: Dataset, methods, n, seed, max_motion, failed, bar) -> Datase
     res = DatasetResult(ds.name, ds.kind, ds.family)
     acc, per_pair = _Acc(), {}
     sub_motion = f"motion<={max_motion:g}"
+    sub_jump = f"jump>{MOTION_JUMP:g}"
+    subsets = ["all", sub_motion]
     for item in ds.items:
         bar.set_postfix_str(f"{ds.name} {item.name}", refresh=False)
         try:
@@ -135,6 +137,8 @@ def _flow_like(ds: Dataset, methods, n, seed, max_motion, failed, bar) -> Datase
         for m in run.pred:
             err = endpoint_error(run.pred[m], run.gt)
             masks = {"all": np.ones(len(err), bool), sub_motion: motion <= max_motion}
+            if run.jump is not None:
+                masks[sub_jump] = run.jump > MOTION_JUMP
             acc.add(m, err, run.status[m], [run.seconds[m]], masks)
             if ds.kind == "homography":
                 per_pair.setdefault(item.name, {})[m] = flow_summary(err, run.status[m], [run.seconds[m]])
@@ -142,7 +146,9 @@ def _flow_like(ds: Dataset, methods, n, seed, max_motion, failed, bar) -> Datase
             res.qualitative = Qualitative(f"{ds.name} {item.name}", to_gray(sample.image1), run.p0, run.gt,
                                           dict(run.pred))
         bar.update(1)
-    for subset in ("all", sub_motion):
+    if ds.kind == "flow":
+        subsets.append(sub_jump)
+    for subset in subsets:
         res.metrics[subset] = {m: flow_summary(*acc.cat(m, subset)) for m in acc.err if m not in failed}
     res.metrics.update({k: {m: v for m, v in d.items() if m not in failed} for k, d in per_pair.items()})
     res.errors = {m: np.concatenate(acc.err[m]) for m in acc.err if m not in failed}

@@ -5,6 +5,7 @@
   homography image inside image 2), each moved by a seeded uniform offset of up to
   :data:`POINT_OFFSET` px per axis, kept where the ground truth at the moved point is valid, at
   most ``n`` per pair (a seeded random subset when there are more).
+- Flow sets also report the points at a motion boundary (``jump>X``, :func:`flow_jump`).
 - MIS tracks: the annotated tracks, started at their first visible frame and tracked frame to frame.
 
 All methods see the same points and the same gray images.
@@ -21,12 +22,19 @@ from .datasets.base import FlowSample, HomographySample, Tracks
 from .metrics import apply_homography
 from .methods import to_gray
 
-__all__ = ["POINT_OFFSET", "PairRun", "TrackRun", "detect_candidates", "flow_gt_at",
-           "run_flow_pair", "run_homography_pair", "run_tracks", "pad_to"]
+__all__ = ["MOTION_JUMP", "JUMP_RADIUS", "POINT_OFFSET", "PairRun", "TrackRun", "detect_candidates", "flow_gt_at",
+           "flow_jump", "run_flow_pair", "run_homography_pair", "run_tracks", "pad_to"]
 
 #: Largest offset (px, per axis) by which a detected point is moved before tracking (the paper's
 #: "points near Harris corners and SIFT keypoints").
 POINT_OFFSET = 2.0
+
+#: A flow-set point is at a motion boundary (the ``jump>X`` subset) where the true flow of the valid
+#: pixels within :data:`JUMP_RADIUS` px of it (larger coordinate: a 19 x 19 square, Deep-PT's receptive
+#: field) spans more than this (px, larger coordinate of max - min).
+MOTION_JUMP = 10.0
+JUMP_RADIUS = 9
+_FAR = np.float32(1e30)  # stands for no value in the max / min filters of flow_jump
 
 Method = Callable[[np.ndarray, np.ndarray, np.ndarray], Tuple[np.ndarray, np.ndarray, float]]
 
@@ -45,6 +53,8 @@ class PairRun:
         Per method: ``(N, 2)`` float32 positions, ``(N,)`` bool, seconds of the call.
     failed : dict
         Per method that raised: the message.
+    jump : numpy.ndarray or None
+        ``(N,)`` float64 span of the true flow around each point (:func:`flow_jump`; flow sets only).
     """
 
     p0: np.ndarray
@@ -53,6 +63,7 @@ class PairRun:
     status: Dict[str, np.ndarray] = field(default_factory=dict)
     seconds: Dict[str, float] = field(default_factory=dict)
     failed: Dict[str, str] = field(default_factory=dict)
+    jump: Optional[np.ndarray] = None
 
     @property
     def motion(self) -> np.ndarray:
@@ -146,6 +157,41 @@ def flow_gt_at(flow: np.ndarray, valid: np.ndarray, pts: np.ndarray) -> Tuple[np
     return uv, ok
 
 
+def flow_jump(flow: np.ndarray, valid: np.ndarray, pts: np.ndarray, radius: int = JUMP_RADIUS) -> np.ndarray:
+    """How much the true flow varies around each point: over the valid pixels within ``radius`` px
+    (larger coordinate) of the point's nearest pixel, the larger coordinate of max - min (px).
+
+    Parameters
+    ----------
+    flow : numpy.ndarray
+        ``(H, W, 2)`` float32.
+    valid : numpy.ndarray
+        ``(H, W)`` bool.
+    pts : numpy.ndarray
+        ``(N, 2)`` ``(x, y)``.
+    radius : int
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(N,)`` float64, 0 where no pixel around the point is valid.
+    """
+    h, w = valid.shape
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    valid = np.asarray(valid, bool)
+    span = np.zeros((h, w), np.float32)
+    for c in range(2):
+        f = np.where(valid, flow[..., c], 0).astype(np.float32)  # (finite where valid: cv2 keeps NaN out)
+        hi = cv2.dilate(np.where(valid, f, -_FAR).astype(np.float32), k)
+        lo = cv2.erode(np.where(valid, f, _FAR).astype(np.float32), k)
+        span = np.maximum(span, hi - lo)
+    span[cv2.dilate(valid.astype(np.uint8), k) == 0] = 0  # nothing valid around
+    p = np.asarray(pts, np.float64).reshape(-1, 2)
+    x = np.clip(np.rint(p[:, 0]).astype(int), 0, w - 1)
+    y = np.clip(np.rint(p[:, 1]).astype(int), 0, h - 1)
+    return span[y, x].astype(np.float64)
+
+
 def pad_to(img: np.ndarray, shape) -> np.ndarray:
     """Crop or zero-pad ``img`` at the bottom/right to ``shape[:2]`` (pixel coordinates unchanged)."""
     h, w = shape[:2]
@@ -179,7 +225,8 @@ def run_flow_pair(sample: FlowSample, methods: Dict[str, Method], n: int,
     cand, uv = cand[ok], uv[ok]
     idx = _choose(n, len(cand), rng)
     p0 = cand[idx]
-    return _run_methods(PairRun(p0, p0.astype(np.float64) + uv[idx]), g1, g2, methods)
+    run = PairRun(p0, p0.astype(np.float64) + uv[idx], jump=flow_jump(sample.flow, sample.valid, p0))
+    return _run_methods(run, g1, g2, methods)
 
 
 def run_homography_pair(sample: HomographySample, methods: Dict[str, Method], n: int,

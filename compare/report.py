@@ -148,7 +148,7 @@ def markdown_tables(results: Sequence[DatasetResult], paper: bool = True) -> str
                 if subset == "homography" and paper:
                     out += ["", "\\* inlier share at the paper's own threshold (da Vinci data, not this data)."]
                 out.append("")
-            elif subset == "all" or subset.startswith("motion<="):
+            elif subset == "all" or subset.startswith(("motion<=", "jump>")):
                 n = next(iter(sub.values()))["n_points"]
                 out += [f"### {subset} ({n} points)", ""]
                 out += _flow_table(sub, paper and r.family == "kitti" and subset == "all")

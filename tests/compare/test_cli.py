@@ -42,7 +42,7 @@ def test_default_run_end_to_end(tmp_path, capsys):
     assert "## default_kitti" in printed and "| klt_fb |" in printed and "Deep-PT (paper)" in printed
     res = _results(out)
     assert set(res) == {"default_kitti", "default_mis"}
-    assert set(res["default_kitti"]) == {"all", "motion<=18"}
+    assert set(res["default_kitti"]) == {"all", "motion<=18", "jump>10"}
     for subset in res["default_kitti"].values():
         assert set(subset) == {"klt", "klt_fb", "dis"}
         for v in subset.values():
