@@ -181,7 +181,7 @@ def flow_jump(flow: np.ndarray, valid: np.ndarray, pts: np.ndarray, radius: int 
     valid = np.asarray(valid, bool)
     span = np.zeros((h, w), np.float32)
     for c in range(2):
-        f = np.where(valid, flow[..., c], 0).astype(np.float32)  # (finite where valid: cv2 keeps NaN out)
+        f = flow[..., c]  # (invalid pixels, NaN or not, are replaced before the filters see them)
         hi = cv2.dilate(np.where(valid, f, -_FAR).astype(np.float32), k)
         lo = cv2.erode(np.where(valid, f, _FAR).astype(np.float32), k)
         span = np.maximum(span, hi - lo)

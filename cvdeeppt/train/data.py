@@ -409,7 +409,7 @@ class SyntheticPairs(IterableDataset):
         super().__init__()
         # of a layered pair's query points, this share is drawn within HALF_RF px of the layer's edge in
         # frame t (the receptive field holds both motions), where the points of rendered scenes with
-        # moving figures gather and most of their misses are
+        # moving figures gather, and over half of Deep-PT's misses on Sintel final
         self.boundary_share = boundary_share
         # pairs blurred pixel by pixel along their own true motion (a moving layer by its own, the
         # background by its), as a rendered shutter blurs each object by its motion
