@@ -7,7 +7,8 @@ deformation. The true position in frame t+1 of a query pixel ``q`` of frame t is
 ``B(q)``; both frames are sampled straight from the base image, so neither is interpolated twice.
 A moving layer (``layer_share``) composites a textured polygon with its own motion ``G`` over both
 frames: a pixel ``q`` of frame t on it has the true position ``G(q)``. A flow blur (``flow_blur_share``)
-smears each pixel of both frames along its own true motion.
+smears each pixel of both frames along its own true motion. With ``boundary_share``, that share of a
+layered pair's query pixels is drawn near the layer's edge.
 Occluders are pasted into either frame, specular highlights are painted at the same image position in
 both frames (they do not move with the surface), and each frame gets its own photometric change,
 blur, motion blur, plasma shading, noise and JPEG (kornia).
@@ -495,9 +496,7 @@ class SyntheticPairs(IterableDataset):
         lo, hi = HALF_RF + RADIUS, size - HALF_RF - RADIUS - 1
         q = rng.integers(lo, hi + 1, (self.points, 2))
         if layer is not None and self.boundary_share > 0:  # (no draw at 0: older streams unchanged)
-            band = _edge_band(layer[0], HALF_RF)
-            band[:lo], band[hi + 1:], band[:, :lo], band[:, hi + 1:] = False, False, False, False
-            cand = np.argwhere(band)
+            cand = np.argwhere(_edge_band(layer[0], HALF_RF)[lo:hi + 1, lo:hi + 1]) + lo
             if len(cand):
                 k = int(rng.binomial(self.points, self.boundary_share))
                 q[:k] = cand[rng.integers(len(cand), size=k)][:, ::-1]
