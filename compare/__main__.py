@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from .benchmark import evaluate, load_methods
 from .datasets import DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, write_default
-from .methods import DEFAULT_METHODS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable, set_deep_weights
+from .methods import DEFAULT_METHODS, LK_PARAMS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable, set_deep_weights
 from .report import markdown_tables, write_outputs
 
 __all__ = ["main", "build_parser", "DEFAULT_POINTS", "DEFAULT_POINTS_EMBEDDED"]
@@ -81,6 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"at most N points per pair (default {DEFAULT_POINTS}; {DEFAULT_POINTS_EMBEDDED} "
                         f"on the embedded default)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the point offsets and subsets (default 0)")
+    p.add_argument("--criteria", type=float, nargs=2, default=None, metavar=("COUNT", "EPS"),
+                   help="Lucas-Kanade termination for every method that takes it (KLT's search, Deep-PT's "
+                        "refinement): at most COUNT iterations, a step under EPS px (default lk_track's 10 0.03; "
+                        "cv2's own default is 30 0.01)")
     p.add_argument("--out", default="compare_results", metavar="DIR", help="output folder (default compare_results/)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -139,6 +143,11 @@ def _run(args, argv) -> int:
     if args.seed < 0:
         _log.error("--seed must be 0 or more, got %d", args.seed)
         return 2
+    if args.criteria is not None:
+        count, eps = args.criteria
+        if not (count >= 1 and count == int(count) and np.isfinite(eps) and eps >= 0):
+            _log.error("--criteria: expected an integer COUNT >= 1 and a finite EPS >= 0, got %g %g", count, eps)
+            return 2
     points = args.points or (DEFAULT_POINTS if given else DEFAULT_POINTS_EMBEDDED)
     weights = None
     runs_deep = any(m.startswith("deep") and m not in PACKAGED_MODELS for m in args.methods)  # what --weights changes
@@ -153,9 +162,14 @@ def _run(args, argv) -> int:
         except Exception as e:  # a file that is not a Deep-PT weights file: say so, run nothing
             _log.error("--weights %s: %s", args.weights, e)
             return 2
+    criteria = LK_PARAMS["criteria"]
+    if args.criteria is not None:
+        LK_PARAMS["criteria"] = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, int(args.criteria[0]),
+                                 float(args.criteria[1]))
     try:
         return _run_with(args, argv, t0, given, points, weights)
     finally:
+        LK_PARAMS["criteria"] = criteria  # later callers of compare.methods get lk_track's again
         if weights is not None and weights["path"] is not None:
             set_deep_weights(None)  # later callers of compare.methods get the packaged weights again
 
@@ -186,6 +200,7 @@ def _run_with(args, argv, t0, given, points, weights) -> int:
         "deep_weights": weights,
         "deep_fast_weights": _packaged_weights(PACKAGED_MODELS["deep_fast"]) if "deep_fast" in methods else None,
         "points": points, "seed": args.seed, "max_motion": args.max_motion, "kitti_gt": args.kitti_gt,
+        "criteria": list(LK_PARAMS["criteria"]),
         "datasets": [{"name": d.name, "root": "(generated)" if not given else str(d.root), "items": len(d.items)}
                      for d in datasets],
         "seconds_total": round(time.perf_counter() - t0, 2),

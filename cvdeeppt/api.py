@@ -225,7 +225,9 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         searches +-18 px at scale ``2**-L``, so 3 levels reach about +-144 px. Reduced while a level
         would be under 24 px.
     criteria : (int type, int maxCount, float epsilon)
-        Termination of the Lucas-Kanade refinement; ``epsilon`` finite.
+        Termination of the Lucas-Kanade refinement; ``epsilon`` finite. Capped at the refinement's
+        tuned budget (at most ``refine_iterations`` iterations, an epsilon of at least
+        ``refine_epsilon``: lk_track's 10 and 0.03), so cv2's default tracks as lk_track's does.
     flags : int
         ``cv2.OPTFLOW_USE_INITIAL_FLOW`` seeds the search from ``nextPts``;
         ``cv2.OPTFLOW_LK_GET_MIN_EIGENVALS`` makes ``err`` KLT's minimum-eigenvalue measure of each

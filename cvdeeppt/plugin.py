@@ -176,7 +176,8 @@ class SparseDeepOpticalFlow:
         maxLevel : int
             Pyramid levels above the image (0 = none).
         crit : (type, maxCount, epsilon)
-            Termination criteria of the refinement.
+            Termination criteria of the refinement (capped at ``refine_iterations`` and
+            ``refine_epsilon``, as in :func:`~cvdeeppt.calcOpticalFlowDeep`).
         flags : int
             ``cv2.OPTFLOW_USE_INITIAL_FLOW`` and/or ``cv2.OPTFLOW_LK_GET_MIN_EIGENVALS``.
         minEigThreshold : float

@@ -76,6 +76,10 @@ DEFAULTS = {
                               # weights of this sigma, px), so a change of gain or bias does not bias it
     "refine_max_shift": 24.0,  # the refinement is kept only where it moves the point at most this far (px)
     "refine_fb": 1.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
+    "refine_iterations": 10,  # that step iterates at most this many times and stops at the latest once it moves
+    "refine_epsilon": 0.03,   # less than this (px), whatever `criteria` asks (cv2's count and epsilon, as
+                              # lk_track's 10 and 0.03: a polish of the deep estimate, tuned at them; cv2's
+                              # default 30 and 0.01 let it drift onto other minima)
     "refine_logit_drop": 6.0,  # and, where it moves the point over 1 px, only where the matcher's logit there
                                # is at most this under its logit at the deep estimate (1e9: no such check;
                                # not applied to the scale search's matches, refined on the resized frame)
@@ -131,6 +135,15 @@ def _unscaled(scale) -> bool:
 def _rows(scale, rows):
     """Per-point factors ``scale`` restricted to ``rows`` (a slice or indices); 1 stays 1."""
     return scale if _unscaled(scale) else scale[rows]
+
+
+def _capped(criteria, iterations: int, epsilon: float) -> tuple:
+    """cv2 termination ``criteria`` with at most ``iterations`` iterations and an epsilon of at least
+    ``epsilon`` (a count or epsilon the type leaves out is cv2's default for it, 30 and 0.01)."""
+    kind, count, eps = criteria
+    count = count if kind & cv2.TERM_CRITERIA_COUNT else 30
+    eps = eps if kind & cv2.TERM_CRITERIA_EPS else 0.01
+    return cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, min(int(count), iterations), max(float(eps), epsilon)
 
 
 def _check_gray(name: str, img) -> None:
@@ -532,7 +545,8 @@ class DeepTracker:
         (``weak_check``), for a score under ``trust_threshold``, its motion agrees with its trusted
         neighbours'.
         ``win_size``, ``criteria`` and ``min_eig_threshold`` also drive the final Lucas-Kanade
-        refinement (seeded by the deep estimate, see :data:`DEFAULTS`). With ``scales``, points under
+        refinement (seeded by the deep estimate, see :data:`DEFAULTS`; ``criteria`` capped at
+        ``refine_iterations`` and ``refine_epsilon``). With ``scales``, points under
         ``trust_threshold`` are searched again with frame t resized; such a match stands only where the
         point is then found and its score reaches ``scale_threshold``, or where its region votes for
         the factor (``scale_votes``; its peak off the window border); elsewhere the point goes back to
@@ -1046,6 +1060,7 @@ class DeepTracker:
         """
         o = self.options
         levels = o["refine_levels"] if levels is None else levels
+        criteria = _capped(criteria, o["refine_iterations"], o["refine_epsilon"])
         prev_pyr, next_pyr = self.pyramid(prev_gray), self.pyramid(next_gray)
         if scale != 1:
             prev_pyr = prev_pyr.rescaled(scale)

@@ -534,8 +534,11 @@ def test_strip_wise_detection_equals_whole_image():
 
 def test_mixed_precision_tracks_as_fp32_with_half_the_feature_memory(pair, points):
     """"mixed" (what "auto" gives where bf16 is not native): the fp32 tower and matching, the maps
-    kept in fp16: positions within 0.01 px of fp32's for 99 % of the points, status equal for 99 %."""
-    fp32, mixed = DeepTracker(precision="fp32"), DeepTracker(precision="mixed")
+    kept in fp16: positions within 0.01 px of fp32's for 99 % of the points, status equal for 99 %, with the
+    refinement run to convergence (cv2's default criteria uncapped: the default budget stops Lucas-Kanade
+    at steps under 0.03 px, so two starts a hundredth of a px apart may stop that far apart)."""
+    converged = dict(refine_iterations=30, refine_epsilon=0.01)
+    fp32, mixed = DeepTracker(precision="fp32", **converged), DeepTracker(precision="mixed", **converged)
     ref, out = _track(fp32, pair, points), _track(mixed, pair, points)
     assert np.quantile(np.abs(out.points - ref.points).max(1), 0.99) <= 0.01
     assert (out.found == ref.found).mean() >= 0.99
@@ -655,3 +658,39 @@ def test_equally_near_neighbours_go_to_the_lower_point_index_whatever_the_other_
     for pool in (np.arange(13), np.arange(1, 5), np.array([0, 2, 3, 4, 7, 9]), np.array([3, 4, 5, 6, 11, 12])):
         tied = [i for i in pool if 1 <= i <= 4]
         np.testing.assert_array_equal(tracker._others(p, pool, np.array([0]), 2)[0], tied[:2])
+
+
+@pytest.mark.parametrize("criteria, capped", [
+    ((cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01), (10, 0.03)),  # cv2's default: capped
+    ((cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 5, 0.1), (5, 0.1)),     # tighter: as given
+    ((cv2.TERM_CRITERIA_COUNT, 20, 0.5), (10, 0.03)),  # no EPS flag: cv2 reads epsilon as 0.01
+    ((cv2.TERM_CRITERIA_EPS, 3, 0.05), (10, 0.05)),    # no COUNT flag: cv2 reads the count as 30
+])
+def test_refinement_termination_is_capped_at_its_tuned_budget(pair, points, criteria, capped, monkeypatch):
+    from cvdeeppt import _opencv
+
+    seen, lk = [], _opencv.calcOpticalFlowPyrLK
+
+    def spy(*args, **kw):
+        if kw.get("flags") == cv2.OPTFLOW_USE_INITIAL_FLOW and "minEigThreshold" in kw:
+            seen.append(kw["criteria"])  # the refinement's calls (the texture measure passes other flags)
+        return lk(*args, **kw)
+
+    monkeypatch.setattr(_opencv, "calcOpticalFlowPyrLK", spy)
+    out = _track(DeepTracker(), pair, points, criteria=criteria)
+    assert seen and set(seen) == {(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, *capped)}
+    monkeypatch.setattr(_opencv, "calcOpticalFlowPyrLK", lk)
+    same = _track(DeepTracker(), pair, points, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, *capped))
+    np.testing.assert_array_equal(out.points, same.points)
+    np.testing.assert_array_equal(out.found, same.found)
+
+
+def test_refinement_budget_options_lift_the_cap(pair, points):
+    default = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+    capped = _track(DeepTracker(), pair, points, criteria=default)
+    free = _track(DeepTracker(refine_iterations=30, refine_epsilon=0.0), pair, points, criteria=default)
+    assert np.abs(free.points - capped.points).max() > 1e-3  # more iterations move some points
+    with pytest.raises(InputError, match="refine_iterations"):
+        DeepTracker(refine_iterations=0)
+    with pytest.raises(InputError, match="refine_epsilon"):
+        DeepTracker(refine_epsilon=-1.0)

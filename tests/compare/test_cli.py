@@ -31,7 +31,7 @@ def test_help_from_the_command_line():
                        timeout=120)
     assert r.returncode == 0
     for flag in ("--kitti", "--kitti-gt", "--mis", "--sintel", "--chairs", "--hpatches", "--methods",
-                 "--max-motion", "--points", "--seed", "--out"):
+                 "--max-motion", "--points", "--seed", "--criteria", "--out"):
         assert flag in r.stdout
 
 
@@ -256,3 +256,31 @@ def test_bad_weights_file_names_the_argument(tmp_path, chairs_root, capsys):
     assert main(["--chairs", str(chairs_root), "--methods", "deep", "--weights", str(bad),
                  "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     assert "--weights" in capsys.readouterr().err
+
+
+def test_criteria_reach_every_lucas_kanade_call_and_run_json(tmp_path, chairs_root, monkeypatch):
+    seen, lk = set(), cv2.calcOpticalFlowPyrLK
+
+    def spy(*args, **kw):
+        seen.add(kw.get("criteria"))
+        return lk(*args, **kw)
+
+    monkeypatch.setattr(methods_mod.cv2, "calcOpticalFlowPyrLK", spy)
+    out = tmp_path / "res"
+    default = methods_mod.LK_PARAMS["criteria"]
+    assert main(["--chairs", str(chairs_root), "--methods", "klt,klt_fb", "--points", "30", "--criteria", "30",
+                 "0.01", "--out", str(out), "--no-progress"]) == 0
+    asked = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+    assert seen == {asked}
+    assert tuple(json.loads((out / "run.json").read_text())["criteria"]) == asked
+    assert methods_mod.LK_PARAMS["criteria"] == default  # restored for later callers
+    main(["--chairs", str(chairs_root), "--methods", "klt", "--points", "30", "--out", str(out), "--no-progress"])
+    assert tuple(json.loads((out / "run.json").read_text())["criteria"]) == default
+
+
+@pytest.mark.parametrize("count, eps", [("0", "0.03"), ("2.5", "0.03"), ("10", "-1"), ("10", "nan")])
+def test_bad_criteria_name_the_argument(tmp_path, chairs_root, capsys, count, eps):
+    assert main(["--chairs", str(chairs_root), "--methods", "klt", "--criteria", count, eps,
+                 "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    assert "--criteria" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
