@@ -212,9 +212,13 @@ def _homography(rng: np.random.Generator, size: int, strong: bool = False) -> np
     return t1 @ m @ t0
 
 
-def _deformation(rng: np.random.Generator, size: int) -> np.ndarray:
-    amp = rng.uniform(0, 2.5) if rng.random() < 0.6 else 0.0
-    n = int(rng.integers(2, 6))
+def _deformation(rng: np.random.Generator, size: int, amp: float | None = None, n: int | None = None) -> np.ndarray:
+    """A smooth ``(size, size, 2)`` displacement field: ``n x n`` Gaussian control vectors of scale ``amp``
+    px, interpolated (by default ``amp`` up to 2.5 px in 60 % of the draws, else 0, and ``n`` 2 to 5)."""
+    if amp is None:
+        amp = rng.uniform(0, 2.5) if rng.random() < 0.6 else 0.0
+    if n is None:
+        n = int(rng.integers(2, 6))
     field = rng.standard_normal((n, n, 2)).astype(np.float32) * amp
     return cv2.resize(field, (size, size), interpolation=cv2.INTER_CUBIC)
 
@@ -262,14 +266,15 @@ def _layer_motion(rng: np.random.Generator, centre: np.ndarray) -> np.ndarray:
 
 
 def _moving_layer(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.ndarray, bq: np.ndarray,
-                  texture: np.ndarray):
+                  texture: np.ndarray, warp_amp: float = 0.0):
     """Composite a textured polygon that moves on its own (a foreground object) over both frames.
 
     The layer is a polygon in frame t+1, showing ``texture`` under a random similarity; in frame t it sits
     where its own motion ``G`` (:func:`_layer_motion`) maps back from, so a frame-t pixel ``q`` on it has the
-    true position ``G(q)``. Returns the two frames, the truth map with the layer's pixels replaced, the
-    frame-t pixels on the layer (coverage over one half) and the frame-t+1 coverage over one half (the
-    background it hides).
+    true position ``G(q)``. ``warp_amp`` > 0: ``G`` also bends, by a smooth field of up to about that many
+    px (a figure that deforms as it moves: limbs, cloth). Returns the two frames, the truth map with the
+    layer's pixels replaced, the frame-t pixels on the layer (coverage over one half) and the frame-t+1
+    coverage over one half (the background it hides).
     """
     size = bq.shape[0]
     lo, hi = HALF_RF + RADIUS, size - HALF_RF - RADIUS - 1
@@ -293,12 +298,20 @@ def _moving_layer(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.nd
 
     gain, bias = rng.uniform(0.6, 1.4), rng.uniform(-30, 30)
     tex = np.clip(texture.astype(np.float32) * gain + bias, 0, 255)
-    layer_t1, layer_t = warp(tex, a), warp(tex, a @ g)
-    alpha_t = warp(alpha_t1, g)
+    gq = grid @ g.T
+    layer_t1 = warp(tex, a)
+    if warp_amp > 0:  # (no draw at 0: older streams unchanged)
+        gq[..., :2] += _deformation(rng, size, float(rng.uniform(0, warp_amp)), int(rng.integers(2, 5)))
+        at = gq @ a.T  # the texture and the coverage sampled at the layer's own bent frame-t+1 positions
+        layer_t = cv2.remap(tex, at[..., 0].astype(np.float32), at[..., 1].astype(np.float32), cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_REFLECT_101)
+        alpha_t = cv2.remap(alpha_t1, gq[..., 0].astype(np.float32), gq[..., 1].astype(np.float32),
+                            cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+    else:
+        layer_t, alpha_t = warp(tex, a @ g), warp(alpha_t1, g)
     frame_t1 = frame_t1 * (1 - alpha_t1) + layer_t1 * alpha_t1
     frame_t = frame_t * (1 - alpha_t) + layer_t * alpha_t
     on_t = alpha_t > 0.5
-    gq = grid @ g.T
     bq = np.where(on_t[..., None], gq[..., :2], bq)
     return frame_t, frame_t1, bq, on_t, alpha_t1 > 0.5
 
@@ -406,8 +419,12 @@ class SyntheticPairs(IterableDataset):
     def __init__(self, batch_pairs: int = 12, points: int = 128, size: int = 128, seed: int = 0,
                  start: int = 0, kitti: list | None = None, kitti_share: float = 0.5,
                  clean: bool = False, strong_share: float = 0.0, leaves: int = 0, blur_share: float = 0.0,
-                 layer_share: float = 0.0, flow_blur_share: float = 0.0, boundary_share: float = 0.0) -> None:
+                 layer_share: float = 0.0, flow_blur_share: float = 0.0, boundary_share: float = 0.0,
+                 layer_warp: float = 0.0) -> None:
         super().__init__()
+        # a moving layer's own motion also bends by a smooth field of up to about this many px (a figure
+        # deforming as it moves, as Sintel's do where Deep-PT misses most)
+        self.layer_warp = layer_warp
         # of a layered pair's query points, this share is drawn within HALF_RF px of the layer's edge in
         # frame t (the receptive field holds both motions), where the points of rendered scenes with
         # moving figures gather, and over half of Deep-PT's misses on Sintel final
@@ -463,7 +480,8 @@ class SyntheticPairs(IterableDataset):
         layer, background = None, bq  # (the background's truth: what a smear along the camera's motion follows)
         if self.layer_share > 0 and rng.random() < self.layer_share:  # (no draw at 0: older streams unchanged)
             frame_t, frame_t1, bq, on_layer, hidden = _moving_layer(rng, frame_t, frame_t1, bq,
-                                                                    bases[int(rng.integers(len(bases)))])
+                                                                    bases[int(rng.integers(len(bases)))],
+                                                                    self.layer_warp)
             layer = on_layer, hidden
         if self.clean:
             return frame_t, frame_t1, *self._queries(rng, bq, occluded_t1, covered_t, layer)

@@ -46,6 +46,7 @@ class TrainConfig:
     layer_share: float = 0.0          # share of synthetic pairs with a foreground layer moving on its own
     flow_blur_share: float = 0.0      # share of synthetic pairs blurred pixel by pixel along their true motion
     boundary_share: float = 0.0       # share of a layered pair's query points drawn near the layer's edge
+    layer_warp: float = 0.0           # a moving layer's motion also bends by a smooth field of up to this (px)
     extra: dict = field(default_factory=dict)
 
 
@@ -148,7 +149,7 @@ def train(cfg: TrainConfig) -> str:
                               start=state["step"], kitti=kitti, kitti_share=cfg.kitti_share,
                               strong_share=cfg.strong_share, leaves=cfg.leaves, blur_share=cfg.blur_share,
                               layer_share=cfg.layer_share, flow_blur_share=cfg.flow_blur_share,
-                              boundary_share=cfg.boundary_share)
+                              boundary_share=cfg.boundary_share, layer_warp=cfg.layer_warp)
         loader = DataLoader(data, batch_size=None, num_workers=cfg.workers,
                             persistent_workers=False, prefetch_factor=4 if cfg.workers else None)
         total, budget = cfg.steps[stage - 1], cfg.minutes[stage - 1] * 60

@@ -152,15 +152,16 @@ def _sharpness(frames):
     return dx + (frames[..., 1:, :] - frames[..., :-1, :]).abs().mean()
 
 
+@pytest.mark.parametrize("warp_amp", [0.0, 6.0])
 @pytest.mark.parametrize("seed", range(6))
-def test_moving_layer_truth_is_its_own_motion(seed):
+def test_moving_layer_truth_is_its_own_motion(seed, warp_amp):
     size = 128
     rng = np.random.default_rng(seed)
     ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
     bq = np.stack([xs + 3, ys - 2], -1)  # the background moves by (3, -2)
     flat = np.full((size, size), 60, np.float32)  # a flat background: only the layer has texture
     texture = base_images(0)[int(rng.integers(20))]
-    ft, ft1, truth, on_layer, hidden = _moving_layer(rng, flat, flat.copy(), bq, texture)
+    ft, ft1, truth, on_layer, hidden = _moving_layer(rng, flat, flat.copy(), bq, texture, warp_amp)
     assert (flat == 60).all() and on_layer.sum() > 100 and hidden.sum() > 100
     q = np.argwhere(on_layer)[:, ::-1]
     t = truth[q[:, 1], q[:, 0]].astype(np.float32)
@@ -283,3 +284,34 @@ def test_flow_blur_share_smooths_the_frames_and_zero_draws_nothing():
             == plain.frame_t).all()
     blurred = SyntheticPairs(batch_pairs=8, points=16, seed=2, flow_blur_share=1.0).batch(0)
     assert _sharpness(blurred.frame_t) < 0.9 * _sharpness(plain.frame_t)
+
+
+# a layered clean pair's query pixels (the stream's last draws) at commit a38adca, before --layer-warp
+LAYERED_QUERIES_AT_A38ADCA = [[[36, 35], [84, 76], [83, 63], [66, 64]], [[85, 73], [86, 28], [35, 77], [41, 100]]]
+
+
+def test_layer_warp_bends_the_layer_and_zero_draws_nothing():
+    def batch(warp):
+        return SyntheticPairs(batch_pairs=2, points=4, seed=4, clean=True, layer_share=1.0, layer_warp=warp).batch(0)
+
+    assert batch(0.0).query.tolist() == LAYERED_QUERIES_AT_A38ADCA
+    assert batch(6.0).query.tolist() != LAYERED_QUERIES_AT_A38ADCA  # its draws come before the queries'
+    size = 128
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float64)
+    bq = np.stack([xs, ys], -1)
+    flat = np.full((size, size), 60, np.float32)
+    residuals = {}
+    for warp in (0.0, 6.0):
+        worst = []
+        for seed in range(6):
+            rng = np.random.default_rng(seed)
+            texture = base_images(0)[int(rng.integers(20))]
+            _, _, truth, on_layer, _ = _moving_layer(rng, flat, flat.copy(), bq, texture, warp)
+            q = np.argwhere(on_layer)[:, ::-1].astype(np.float64)
+            t = truth[on_layer]
+            x = np.concatenate([q, np.ones((len(q), 1))], 1)
+            fit = x @ np.linalg.lstsq(x, t, rcond=None)[0]  # the best affine motion of the layer
+            worst.append(np.abs(fit - t).max())
+        residuals[warp] = max(worst)
+    assert residuals[0.0] < 1e-6  # a similarity: affine exactly
+    assert residuals[6.0] > 1.0  # bent: no affine motion explains it
