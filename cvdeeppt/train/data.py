@@ -6,7 +6,8 @@ procedural textures): frame t+1 ``I(p) = base(A p)`` and frame t ``J(q) = base(A
 deformation. The true position in frame t+1 of a query pixel ``q`` of frame t is therefore exactly
 ``B(q)``; both frames are sampled straight from the base image, so neither is interpolated twice.
 A moving layer (``layer_share``) composites a textured polygon with its own motion ``G`` over both
-frames: a pixel ``q`` of frame t on it has the true position ``G(q)``. A flow blur (``flow_blur_share``)
+frames: a pixel ``q`` of frame t on it has the true position ``G(q)`` (with ``layer_warp``, ``G`` bends by a
+smooth field: a deforming figure). A flow blur (``flow_blur_share``)
 smears each pixel of both frames along its own true motion. With ``boundary_share``, that share of a
 layered pair's query pixels is drawn near the layer's edge.
 Occluders are pasted into either frame, specular highlights are painted at the same image position in
