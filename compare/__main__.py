@@ -85,6 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Lucas-Kanade termination for every method that takes it (KLT's search, Deep-PT's "
                         "refinement): at most COUNT iterations, a step under EPS px (default lk_track's 10 0.03; "
                         "cv2's own default is 30 0.01)")
+    p.add_argument("--win-size", type=int, default=None, metavar="PX",
+                   help="Lucas-Kanade window side for every method that takes it (default 21; lk_track uses 15)")
+    p.add_argument("--max-level", type=int, default=None, metavar="L",
+                   help="pyramid levels for every method that takes it (default 3; lk_track uses 2)")
     p.add_argument("--out", default="compare_results", metavar="DIR", help="output folder (default compare_results/)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -148,6 +152,12 @@ def _run(args, argv) -> int:
         if not (count >= 1 and count == int(count) and np.isfinite(eps) and eps >= 0):
             _log.error("--criteria: expected an integer COUNT >= 1 and a finite EPS >= 0, got %g %g", count, eps)
             return 2
+    if args.win_size is not None and not 3 <= args.win_size <= 1024:
+        _log.error("--win-size: expected a side of 3 to 1024 px, got %d", args.win_size)
+        return 2
+    if args.max_level is not None and not 0 <= args.max_level <= 16:
+        _log.error("--max-level: expected 0 to 16, got %d", args.max_level)
+        return 2
     points = args.points or (DEFAULT_POINTS if given else DEFAULT_POINTS_EMBEDDED)
     weights = None
     runs_deep = any(m.startswith("deep") and m not in PACKAGED_MODELS for m in args.methods)  # what --weights changes
@@ -162,14 +172,18 @@ def _run(args, argv) -> int:
         except Exception as e:  # a file that is not a Deep-PT weights file: say so, run nothing
             _log.error("--weights %s: %s", args.weights, e)
             return 2
-    criteria = LK_PARAMS["criteria"]
+    saved = dict(LK_PARAMS)
     if args.criteria is not None:
         LK_PARAMS["criteria"] = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, int(args.criteria[0]),
                                  float(args.criteria[1]))
+    if args.win_size is not None:
+        LK_PARAMS["winSize"] = (args.win_size, args.win_size)
+    if args.max_level is not None:
+        LK_PARAMS["maxLevel"] = args.max_level
     try:
         return _run_with(args, argv, t0, given, points, weights)
     finally:
-        LK_PARAMS["criteria"] = criteria  # later callers of compare.methods get lk_track's again
+        LK_PARAMS.update(saved)  # later callers of compare.methods get the defaults again
         if weights is not None and weights["path"] is not None:
             set_deep_weights(None)  # later callers of compare.methods get the packaged weights again
 
@@ -200,7 +214,8 @@ def _run_with(args, argv, t0, given, points, weights) -> int:
         "deep_weights": weights,
         "deep_fast_weights": _packaged_weights(PACKAGED_MODELS["deep_fast"]) if "deep_fast" in methods else None,
         "points": points, "seed": args.seed, "max_motion": args.max_motion, "kitti_gt": args.kitti_gt,
-        "criteria": list(LK_PARAMS["criteria"]),
+        "lk_params": {"winSize": list(LK_PARAMS["winSize"]), "maxLevel": LK_PARAMS["maxLevel"],
+                      "criteria": list(LK_PARAMS["criteria"])},
         "datasets": [{"name": d.name, "root": "(generated)" if not given else str(d.root), "items": len(d.items)}
                      for d in datasets],
         "seconds_total": round(time.perf_counter() - t0, 2),

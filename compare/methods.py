@@ -55,7 +55,8 @@ __all__ = ["DEFAULT_METHODS", "LK_PARAMS", "METHOD_NAMES", "PACKAGED_MODELS", "M
 #: KLT parameters. OpenCV's ``lk_track.py`` uses ``winSize=(15, 15), maxLevel=2``; the project's
 #: measured reference numbers (KLT 69.5 / 73.3 / 74.5 % at 1 / 2 / 3 px on the shared KITTI pair,
 #: DESIGN.md) used 21x21 windows and 3 levels, which are also ``calcOpticalFlowDeep``'s defaults,
-#: so every method gets these. The criteria are lk_track's (``--criteria`` sets others for a run).
+#: so every method gets these. The criteria are lk_track's. ``--criteria``, ``--win-size`` and
+#: ``--max-level`` set others for a run.
 LK_PARAMS = dict(
     winSize=(21, 21),
     maxLevel=3,

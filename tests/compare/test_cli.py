@@ -31,7 +31,7 @@ def test_help_from_the_command_line():
                        timeout=120)
     assert r.returncode == 0
     for flag in ("--kitti", "--kitti-gt", "--mis", "--sintel", "--chairs", "--hpatches", "--methods",
-                 "--max-motion", "--points", "--seed", "--criteria", "--out"):
+                 "--max-motion", "--points", "--seed", "--criteria", "--win-size", "--max-level", "--out"):
         assert flag in r.stdout
 
 
@@ -258,29 +258,34 @@ def test_bad_weights_file_names_the_argument(tmp_path, chairs_root, capsys):
     assert "--weights" in capsys.readouterr().err
 
 
-def test_criteria_reach_every_lucas_kanade_call_and_run_json(tmp_path, chairs_root, monkeypatch):
+def test_lk_params_reach_every_lucas_kanade_call_and_run_json(tmp_path, chairs_root, monkeypatch):
     seen, lk = set(), cv2.calcOpticalFlowPyrLK
 
     def spy(*args, **kw):
-        seen.add(kw.get("criteria"))
+        seen.add((kw.get("winSize"), kw.get("maxLevel"), kw.get("criteria")))
         return lk(*args, **kw)
 
     monkeypatch.setattr(methods_mod.cv2, "calcOpticalFlowPyrLK", spy)
     out = tmp_path / "res"
-    default = methods_mod.LK_PARAMS["criteria"]
+    default = dict(methods_mod.LK_PARAMS)
     assert main(["--chairs", str(chairs_root), "--methods", "klt,klt_fb", "--points", "30", "--criteria", "30",
-                 "0.01", "--out", str(out), "--no-progress"]) == 0
+                 "0.01", "--win-size", "15", "--max-level", "2", "--out", str(out), "--no-progress"]) == 0
     asked = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-    assert seen == {asked}
-    assert tuple(json.loads((out / "run.json").read_text())["criteria"]) == asked
-    assert methods_mod.LK_PARAMS["criteria"] == default  # restored for later callers
+    assert seen == {((15, 15), 2, asked)}
+    run = json.loads((out / "run.json").read_text())["lk_params"]
+    assert run == {"winSize": [15, 15], "maxLevel": 2, "criteria": list(asked)}
+    assert methods_mod.LK_PARAMS == default  # restored for later callers
     main(["--chairs", str(chairs_root), "--methods", "klt", "--points", "30", "--out", str(out), "--no-progress"])
-    assert tuple(json.loads((out / "run.json").read_text())["criteria"]) == default
+    run = json.loads((out / "run.json").read_text())["lk_params"]
+    assert run == {"winSize": list(default["winSize"]), "maxLevel": default["maxLevel"],
+                   "criteria": list(default["criteria"])}
 
 
-@pytest.mark.parametrize("count, eps", [("0", "0.03"), ("2.5", "0.03"), ("10", "-1"), ("10", "nan")])
-def test_bad_criteria_name_the_argument(tmp_path, chairs_root, capsys, count, eps):
-    assert main(["--chairs", str(chairs_root), "--methods", "klt", "--criteria", count, eps,
-                 "--out", str(tmp_path / "o"), "--no-progress"]) == 2
-    assert "--criteria" in capsys.readouterr().err
+@pytest.mark.parametrize("args", [["--criteria", "0", "0.03"], ["--criteria", "2.5", "0.03"],
+                                  ["--criteria", "10", "-1"], ["--criteria", "10", "nan"], ["--win-size", "2"],
+                                  ["--win-size", "2000"], ["--max-level", "-1"], ["--max-level", "17"]])
+def test_bad_lk_params_name_the_argument(tmp_path, chairs_root, capsys, args):
+    assert main(["--chairs", str(chairs_root), "--methods", "klt", *args, "--out", str(tmp_path / "o"),
+                 "--no-progress"]) == 2
+    assert args[0] in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
