@@ -86,9 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "refinement): at most COUNT iterations, a step under EPS px (default lk_track's 10 0.03; "
                         "cv2's own default is 30 0.01)")
     p.add_argument("--win-size", type=int, default=None, metavar="PX",
-                   help="Lucas-Kanade window side for every method that takes it (default 21; lk_track uses 15)")
+                   help="Lucas-Kanade window side, 3 to 1024, for every method that takes it (default 21; lk_track "
+                        "uses 15)")
     p.add_argument("--max-level", type=int, default=None, metavar="L",
-                   help="pyramid levels for every method that takes it (default 3; lk_track uses 2)")
+                   help="pyramid levels, 0 to 16, for every method that takes it (default 3; lk_track uses 2)")
     p.add_argument("--out", default="compare_results", metavar="DIR", help="output folder (default compare_results/)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -149,8 +150,10 @@ def _run(args, argv) -> int:
         return 2
     if args.criteria is not None:
         count, eps = args.criteria
-        if not (count >= 1 and count == int(count) and np.isfinite(eps) and eps >= 0):
-            _log.error("--criteria: expected an integer COUNT >= 1 and a finite EPS >= 0, got %g %g", count, eps)
+        if not (np.isfinite(count) and 1 <= count <= 2**31 - 1 and count == int(count) and np.isfinite(eps)
+                and eps >= 0):
+            _log.error("--criteria: expected an integer COUNT of 1 to 2**31 - 1 and a finite EPS >= 0, got %g %g",
+                       count, eps)
             return 2
     if args.win_size is not None and not 3 <= args.win_size <= 1024:
         _log.error("--win-size: expected a side of 3 to 1024 px, got %d", args.win_size)

@@ -227,7 +227,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     criteria : (int type, int maxCount, float epsilon)
         Termination of the Lucas-Kanade refinement; ``epsilon`` finite. Capped at the refinement's
         tuned budget (at most ``refine_iterations`` iterations, an epsilon of at least
-        ``refine_epsilon``: lk_track's 10 and 0.03), so cv2's default tracks as lk_track's does.
+        ``refine_epsilon``: lk_track's 10 and 0.03), so cv2's default tracks as lk_track's does (with
+        the default options: the ``klt_hypothesis`` search takes it as given).
     flags : int
         ``cv2.OPTFLOW_USE_INITIAL_FLOW`` seeds the search from ``nextPts``;
         ``cv2.OPTFLOW_LK_GET_MIN_EIGENVALS`` makes ``err`` KLT's minimum-eigenvalue measure of each

@@ -542,6 +542,11 @@ def test_mixed_precision_tracks_as_fp32_with_half_the_feature_memory(pair, point
     ref, out = _track(fp32, pair, points), _track(mixed, pair, points)
     assert np.quantile(np.abs(out.points - ref.points).max(1), 0.99) <= 0.01
     assert (out.found == ref.found).mean() >= 0.99
+    # with the default budget: within the refinement's epsilon
+    ref_d, out_d = _track(DeepTracker(precision="fp32"), pair, points), _track(DeepTracker(precision="mixed"), pair,
+                                                                               points)
+    assert np.quantile(np.abs(out_d.points - ref_d.points).max(1), 0.99) <= DEFAULTS["refine_epsilon"]
+    assert (out_d.found == ref_d.found).mean() >= 0.99
     maps = [t.features(t.pyramid(pair[0]), 0) for t in (fp32, mixed)]
     assert maps[1].dtype == torch.float16 and maps[0].nbytes == 2 * maps[1].nbytes
     assert fp32._pair_bytes(1000, 1000) == 2 * mixed._pair_bytes(1000, 1000)  # the blocks' budget counts fp16

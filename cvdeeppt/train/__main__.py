@@ -50,8 +50,8 @@ def main(argv=None) -> None:
     p.add_argument("--boundary-share", type=float, default=d.boundary_share,
                    help="share of a layered pair's query points drawn within 9 px of the moving layer's edge")
     p.add_argument("--layer-warp", type=float, default=d.layer_warp,
-                   help="a moving layer's own motion also bends by a smooth field of up to this many px "
-                        "(a deforming figure)")
+                   help="with --layer-share: a moving layer's own motion also bends by a smooth field whose "
+                        "control vectors' standard deviation is drawn up to this many px (a deforming figure)")
     args = p.parse_args(argv)
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                          if hasattr(args, f.name)})

@@ -272,10 +272,10 @@ def _moving_layer(rng: np.random.Generator, frame_t: np.ndarray, frame_t1: np.nd
 
     The layer is a polygon in frame t+1, showing ``texture`` under a random similarity; in frame t it sits
     where its own motion ``G`` (:func:`_layer_motion`) maps back from, so a frame-t pixel ``q`` on it has the
-    true position ``G(q)``. ``warp_amp`` > 0: ``G`` also bends, by a smooth field of up to about that many
-    px (a figure that deforms as it moves: limbs, cloth). Returns the two frames, the truth map with the
-    layer's pixels replaced, the frame-t pixels on the layer (coverage over one half) and the frame-t+1
-    coverage over one half (the background it hides).
+    true position ``G(q)``. ``warp_amp`` > 0: ``G`` also bends, by a smooth field whose control vectors have
+    a standard deviation drawn up to that many px (a figure that deforms as it moves: limbs, cloth).
+    Returns the two frames, the truth map with the layer's pixels replaced, the frame-t pixels on the
+    layer (coverage over one half) and the frame-t+1 coverage over one half (the background it hides).
     """
     size = bq.shape[0]
     lo, hi = HALF_RF + RADIUS, size - HALF_RF - RADIUS - 1
@@ -423,8 +423,8 @@ class SyntheticPairs(IterableDataset):
                  layer_share: float = 0.0, flow_blur_share: float = 0.0, boundary_share: float = 0.0,
                  layer_warp: float = 0.0) -> None:
         super().__init__()
-        # a moving layer's own motion also bends by a smooth field of up to about this many px (a figure
-        # deforming as it moves, as Sintel's do where Deep-PT misses most)
+        # a moving layer's own motion also bends by a smooth field (control vectors' standard deviation drawn up
+        # to this many px: a figure deforming as it moves, as Sintel's do where Deep-PT misses most)
         self.layer_warp = layer_warp
         # of a layered pair's query points, this share is drawn within HALF_RF px of the layer's edge in
         # frame t (the receptive field holds both motions), where the points of rendered scenes with

@@ -46,7 +46,7 @@ class TrainConfig:
     layer_share: float = 0.0          # share of synthetic pairs with a foreground layer moving on its own
     flow_blur_share: float = 0.0      # share of synthetic pairs blurred pixel by pixel along their true motion
     boundary_share: float = 0.0       # share of a layered pair's query points drawn near the layer's edge
-    layer_warp: float = 0.0           # a moving layer's motion also bends by a smooth field of up to this (px)
+    layer_warp: float = 0.0           # a moving layer's motion also bends (smooth field, std drawn up to this px)
     extra: dict = field(default_factory=dict)
 
 

@@ -265,11 +265,17 @@ def test_lk_params_reach_every_lucas_kanade_call_and_run_json(tmp_path, chairs_r
         seen.add((kw.get("winSize"), kw.get("maxLevel"), kw.get("criteria")))
         return lk(*args, **kw)
 
+    def deep(prev, nxt, pts, next_pts, **kw):  # what calcOpticalFlowDeep is given
+        kw.pop("model")
+        seen.add((kw["winSize"], kw["maxLevel"], kw["criteria"]))
+        return pts.copy(), np.ones((len(pts), 1), np.uint8), np.zeros((len(pts), 1), np.float32)
+
     monkeypatch.setattr(methods_mod.cv2, "calcOpticalFlowPyrLK", spy)
+    monkeypatch.setattr(methods_mod, "_import_deep", lambda: deep)
     out = tmp_path / "res"
     default = dict(methods_mod.LK_PARAMS)
-    assert main(["--chairs", str(chairs_root), "--methods", "klt,klt_fb", "--points", "30", "--criteria", "30",
-                 "0.01", "--win-size", "15", "--max-level", "2", "--out", str(out), "--no-progress"]) == 0
+    assert main(["--chairs", str(chairs_root), "--methods", "deep,klt,klt_fb", "--points", "30", "--criteria",
+                 "30", "0.01", "--win-size", "15", "--max-level", "2", "--out", str(out), "--no-progress"]) == 0
     asked = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     assert seen == {((15, 15), 2, asked)}
     run = json.loads((out / "run.json").read_text())["lk_params"]
@@ -281,9 +287,10 @@ def test_lk_params_reach_every_lucas_kanade_call_and_run_json(tmp_path, chairs_r
                    "criteria": list(default["criteria"])}
 
 
-@pytest.mark.parametrize("args", [["--criteria", "0", "0.03"], ["--criteria", "2.5", "0.03"],
-                                  ["--criteria", "10", "-1"], ["--criteria", "10", "nan"], ["--win-size", "2"],
-                                  ["--win-size", "2000"], ["--max-level", "-1"], ["--max-level", "17"]])
+@pytest.mark.parametrize("args", [
+    ["--criteria", "0", "0.03"], ["--criteria", "2.5", "0.03"], ["--criteria", "10", "-1"], ["--criteria", "10", "nan"],
+    ["--criteria", "inf", "0.03"], ["--win-size", "2"], ["--win-size", "2000"], ["--max-level", "-1"],
+    ["--max-level", "17"]])
 def test_bad_lk_params_name_the_argument(tmp_path, chairs_root, capsys, args):
     assert main(["--chairs", str(chairs_root), "--methods", "klt", *args, "--out", str(tmp_path / "o"),
                  "--no-progress"]) == 2
