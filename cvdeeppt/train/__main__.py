@@ -35,7 +35,9 @@ def main(argv=None) -> None:
     p.add_argument("--device", default=d.device, choices=["cpu", "cuda", "auto"])
     p.add_argument("--kitti-root", default=None, help="KITTI 2012/2015 folder with training/ to mix in")
     p.add_argument("--kitti-share", type=float, default=d.kitti_share)
-    p.add_argument("--amp", action="store_true", help="bfloat16 autocast for the tower (AMX CPUs, GPUs)")
+    p.add_argument("--amp", action="store_true",
+                   help="bfloat16 autocast for the tower (AMX / AVX512-BF16 CPUs, GPUs; emulated elsewhere, "
+                        "several times slower than float32: warns)")
     p.add_argument("--init", default=None, help="weights file to fine-tune from (same architecture)")
     p.add_argument("--strong-share", type=float, default=d.strong_share,
                    help="share of synthetic pairs with strong geometry, often dark or motion-blurred")

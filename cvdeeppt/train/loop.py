@@ -6,6 +6,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -14,6 +15,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from ..model import RADIUS, DeepPT, normalize, subpixel_peak
+from ..tracker import _native_bf16
 from .data import HALF_RF, PairBatch, SyntheticPairs, kitti_pairs
 
 __all__ = ["TrainConfig", "train", "point_logits"]
@@ -136,6 +138,13 @@ def train(cfg: TrainConfig) -> str:
                              f"--channels/--out-channels {model.config}")
         model.load_state_dict(init.state_dict(), strict=True)
     kitti = kitti_pairs(cfg.kitti_root) if cfg.kitti_root else None
+    if cfg.amp and not _native_bf16(device):
+        # emulated bf16 is much slower than float32 (a deeppt_fast stage-1 step took 7.7 s against 1.2 s
+        # on a 2-core AVX2 CPU): said once, in the log too, and run as asked
+        note = (f"--amp on {device.type} without native bfloat16 (no AVX512-BF16/AMX, or a GPU without bf16 "
+                "units): emulated, several times slower than float32; leave --amp out here")
+        warnings.warn(note, RuntimeWarning, stacklevel=2)
+        log(warning=note)
 
     for stage in (1, 2, 3):
         if state["stage"] > stage:

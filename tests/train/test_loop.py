@@ -93,3 +93,24 @@ def test_init_with_another_architecture_names_the_argument(tmp_path):
     with pytest.raises(ValueError, match="--init .*differs"):
         main(["--out", str(tmp_path / "b"), "--steps", "1,1,1", "--init", str(tmp_path / "a" / "deeppt.pt"),
               "--channels", "16", "--out-channels", "16", "--workers", "0"])
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_amp_without_native_bf16_warns_and_logs(tmp_path, monkeypatch, native):
+    import warnings
+
+    import cvdeeppt.train.loop as loop
+
+    monkeypatch.setattr(loop, "_native_bf16", lambda device: native)
+    args = ["--out", str(tmp_path / "r"), "--steps", "1,1,1", "--batch-pairs", "2", "--points", "8", "--size", "96",
+            "--workers", "0", "--channels", "8", "--out-channels", "16", "--amp"]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        main(args)
+    said = [w for w in caught if issubclass(w.category, RuntimeWarning) and "--amp" in str(w.message)]
+    logged = [json.loads(line) for line in open(tmp_path / "r" / "train.log")]
+    assert len(said) == (0 if native else 1)
+    assert sum("warning" in rec for rec in logged) == (0 if native else 1)
+    if not native:
+        assert "without native bfloat16" in str(said[0].message)
+        assert (tmp_path / "r" / "deeppt.pt").exists()  # run as asked
