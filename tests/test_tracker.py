@@ -38,6 +38,24 @@ def test_point_chunks_equal_one_batch(pair, points):
     np.testing.assert_allclose(out.score, ref.score, atol=1e-6)
 
 
+def test_points_tracked_on_their_own_without_the_neighbour_logic(pair, points):
+    """By default a point's result depends on the other points of the call (neighbour search, fallback,
+    regions' votes); with those off, each point is tracked on its own, as by KLT."""
+    prev, nxt = pair
+    nxt = nxt.copy()
+    moved = cv2.warpAffine(prev, np.float32([[1, 0, -25], [0, 1, 9]]), (900, 240), borderMode=cv2.BORDER_REFLECT)
+    nxt[60:180, 300:500] = moved[60:180, 300:500]  # a second motion (25 px) over a block
+    few = points[:80]
+    for kw, same in (({}, False), ({"neighbours": 0, "fallback": False, "scale_votes": 0}, True)):
+        tracker = DeepTracker(**kw)
+        alone = tracker.track(prev, nxt, few, max_level=2)
+        among = tracker.track(prev, nxt, points, max_level=2)
+        assert np.array_equal(alone.points, among.points[:80]) is same, kw
+        if same:
+            np.testing.assert_array_equal(alone.found, among.found[:80])
+            np.testing.assert_array_equal(alone.score, among.score[:80])
+
+
 def test_window_buffer_is_per_thread_reused_and_cleared(pair, points):
     import threading
 
