@@ -46,14 +46,16 @@ def test_points_tracked_on_their_own_without_the_neighbour_logic(pair, points):
     moved = cv2.warpAffine(prev, np.float32([[1, 0, -25], [0, 1, 9]]), (900, 240), borderMode=cv2.BORDER_REFLECT)
     nxt[60:180, 300:500] = moved[60:180, 300:500]  # a second motion (25 px) over a block
     few = points[:80]
-    for kw, same in (({}, False), ({"neighbours": 0, "fallback": False, "scale_votes": 0}, True)):
+    for kw, alone_only in (({}, False), ({"neighbours": 0, "scale_votes": 0}, True)):  # (neighbours 0: no fallback)
         tracker = DeepTracker(**kw)
         alone = tracker.track(prev, nxt, few, max_level=2)
         among = tracker.track(prev, nxt, points, max_level=2)
-        assert np.array_equal(alone.points, among.points[:80]) is same, kw
-        if same:
+        if alone_only:
+            np.testing.assert_array_equal(alone.points, among.points[:80])
             np.testing.assert_array_equal(alone.found, among.found[:80])
             np.testing.assert_array_equal(alone.score, among.score[:80])
+        else:  # some point moves by over 10 px with the company it keeps
+            assert np.abs(alone.points - among.points[:80]).max() > 10
 
 
 def test_window_buffer_is_per_thread_reused_and_cleared(pair, points):
@@ -553,8 +555,9 @@ def test_strip_wise_detection_equals_whole_image():
 def test_mixed_precision_tracks_as_fp32_with_half_the_feature_memory(pair, points):
     """"mixed" (what "auto" gives where bf16 is not native): the fp32 tower and matching, the maps
     kept in fp16: positions within 0.01 px of fp32's for 99 % of the points, status equal for 99 %, with the
-    refinement run to convergence (cv2's default criteria uncapped: the default budget stops Lucas-Kanade
-    at steps under 0.03 px, so two starts a hundredth of a px apart may stop that far apart)."""
+    refinement given cv2's default budget (30 iterations, 0.01 px: the cap raised to it); with the default
+    cap (steps under 0.03 px stop Lucas-Kanade, so two starts a hundredth of a px apart may stop that far
+    apart), within 0.03 px."""
     converged = dict(refine_iterations=30, refine_epsilon=0.01)
     fp32, mixed = DeepTracker(precision="fp32", **converged), DeepTracker(precision="mixed", **converged)
     ref, out = _track(fp32, pair, points), _track(mixed, pair, points)
