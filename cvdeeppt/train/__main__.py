@@ -16,6 +16,22 @@ def _triple(kind):
     return parse
 
 
+def _bounded(lo: float, hi: float):
+    """An argparse type: a finite float in [lo, hi]."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not lo <= value <= hi:  # (NaN fails too)
+            raise argparse.ArgumentTypeError(f"expected a number from {lo:g} to {hi:g}, got {text!r}")
+        return value
+    return parse
+
+
+_share = _bounded(0.0, 1.0)
+
+
 def main(argv=None) -> None:
     d = TrainConfig()
     p = argparse.ArgumentParser(prog="python -m cvdeeppt.train", description=__doc__)
@@ -34,26 +50,27 @@ def main(argv=None) -> None:
     p.add_argument("--threads", type=int, default=d.threads)
     p.add_argument("--device", default=d.device, choices=["cpu", "cuda", "auto"])
     p.add_argument("--kitti-root", default=None, help="KITTI 2012/2015 folder with training/ to mix in")
-    p.add_argument("--kitti-share", type=float, default=d.kitti_share)
+    p.add_argument("--kitti-share", type=_share, default=d.kitti_share)
     p.add_argument("--amp", action="store_true",
                    help="bfloat16 autocast for the tower (AMX / AVX512-BF16 CPUs, GPUs; emulated elsewhere, "
                         "several times slower than float32: warns)")
     p.add_argument("--init", default=None, help="weights file to fine-tune from (same architecture)")
-    p.add_argument("--strong-share", type=float, default=d.strong_share,
+    p.add_argument("--strong-share", type=_share, default=d.strong_share,
                    help="share of synthetic pairs with strong geometry, often dark or motion-blurred")
     p.add_argument("--leaves", type=int, default=d.leaves,
                    help="dead-leaves base images (shapes filled with patches of the others) to add")
-    p.add_argument("--blur-share", type=float, default=d.blur_share,
+    p.add_argument("--blur-share", type=_share, default=d.blur_share,
                    help="share of synthetic pairs smeared along their motion, often defocused or hazy")
-    p.add_argument("--layer-share", type=float, default=d.layer_share,
+    p.add_argument("--layer-share", type=_share, default=d.layer_share,
                    help="share of synthetic pairs with a textured foreground layer moving on its own")
-    p.add_argument("--flow-blur-share", type=float, default=d.flow_blur_share,
+    p.add_argument("--flow-blur-share", type=_share, default=d.flow_blur_share,
                    help="share of synthetic pairs blurred pixel by pixel along their own true motion")
-    p.add_argument("--boundary-share", type=float, default=d.boundary_share,
+    p.add_argument("--boundary-share", type=_share, default=d.boundary_share,
                    help="share of a layered pair's query points drawn within 9 px of the moving layer's edge")
-    p.add_argument("--layer-warp", type=float, default=d.layer_warp,
+    p.add_argument("--layer-warp", type=_bounded(0.0, 1e3), default=d.layer_warp,
                    help="with --layer-share: a moving layer's own motion also bends by a smooth field whose "
-                        "control vectors' standard deviation is drawn up to this many px (a deforming figure)")
+                        "control vectors' standard deviation is drawn up to this many px (0 to 1000; a deforming "
+                        "figure)")
     args = p.parse_args(argv)
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                          if hasattr(args, f.name)})

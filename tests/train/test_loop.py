@@ -114,3 +114,14 @@ def test_amp_without_native_bf16_warns_and_logs(tmp_path, monkeypatch, native):
     if not native:
         assert "without native bfloat16" in str(said[0].message)
         assert (tmp_path / "r" / "deeppt.pt").exists()  # run as asked
+
+
+@pytest.mark.parametrize("option, value", [("--layer-warp", "-1"), ("--layer-warp", "nan"), ("--layer-warp", "inf"),
+                                           ("--layer-share", "1.5"), ("--strong-share", "x"),
+                                           ("--boundary-share", "-0.1")])
+def test_bad_shares_and_warp_name_the_option(tmp_path, capsys, option, value):
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "r"), option, value])
+    err = capsys.readouterr().err
+    assert f"argument {option}" in err and repr(value) in err
+    assert not (tmp_path / "r").exists()  # refused before anything ran
