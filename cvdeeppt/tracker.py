@@ -90,6 +90,10 @@ DEFAULTS = {
     "point_chunk": 4096,      # points carried through the pyramid together (bounds memory)
     "feature_budget_mb": 2048.0,  # pairs whose feature pyramids exceed this are tracked in blocks on crops
     "chunk": 128,             # points per window gather (small enough to stay in cache: fastest)
+    "match_tile": 64,         # > 0: where matching computes in fp32 on the CPU, the windows on the map of points
+                              # whose search centres share a tile of this many px (per level) are correlated
+                              # together, one matrix product with the map region they cover, not gathered one
+                              # by one (0: always gathered; bf16 and CUDA always gather)
     "tile_pixels": 1 << 19,   # the tower runs over strips of about this many output pixels (bounds memory)
     "cache_size": 2,          # images whose feature pyramids are kept (keyed by content hash)
     "min_level_size": 24,     # a pyramid level is built only while both sides are at least this
@@ -156,8 +160,9 @@ def _check_gray(name: str, img) -> None:
 _PRECISIONS = ("auto", "fp32", "bf16", "mixed")  # values of the precision option
 _PRECISION_TEXT = "'auto', 'fp32', 'bf16' or 'mixed'"
 # int options for which 0 is allowed
-_ZERO_OK = ("dense_pixels", "neighbours", "scale_votes", "refine_levels", "fallback_levels")
-_MAXIMA = {"scale_votes": 256}  # int options with an upper bound (memory: a row of indices per point)
+_ZERO_OK = ("dense_pixels", "neighbours", "scale_votes", "refine_levels", "fallback_levels", "match_tile")
+_MAXIMA = {"scale_votes": 256,  # int options with an upper bound (memory: a row of indices per point;
+           "match_tile": 1024}  # a tile's product: its points times its region)
 # the fallback's affine fit: the ridge on its linear part (px^2; among 0.3 to 300 on the shared pairs, 1 to 3
 # equal and best) and the largest gradient of the motion it believes (px per px; a steeper fit comes from
 # nearly collinear neighbours, not from a surface; 0.5 cost 0.2 point on Sintel, 1 nothing)
@@ -475,6 +480,31 @@ class DeepTracker:
             windows = self._window_buffer(len(q), c, self.dtype, "converted").copy_(windows)
         return torch.bmm(windows.view(len(q), WINDOW * WINDOW, c), vec[:, :, None])[:, :, 0]
 
+    @torch.inference_mode()
+    def _match_tiles(self, prev_map, next_map, query, centre, out) -> None:
+        """:meth:`_match` by tiles, into ``out`` ``(n, 37 * 37)`` float32: the points whose integer centres
+        share a ``match_tile`` tile are correlated with the map region their windows cover in one matrix
+        product, and each window's logits are read out of it, so no window is copied out of the map (on
+        the CPU in fp32, 2x to 4x faster than the gathers on the shared KITTI pair's levels 0 and 1, whose
+        points crowd). Positions off the map hold the value at the nearest pixel on it (as ``border``)."""
+        h, w, c = next_map.shape
+        t = self.options["match_tile"]
+        q = torch.from_numpy(query).to(self.device)
+        vec = prev_map[q[:, 1], q[:, 0]].to(self.dtype)  # (n, C)
+        key = (np.clip(centre[:, 1], 0, h - 1) // t) * (w // t + 1) + np.clip(centre[:, 0], 0, w - 1) // t
+        order = np.argsort(key, kind="stable")
+        offsets = np.arange(-RADIUS, RADIUS + 1)
+        for sel in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
+            xs = np.clip(centre[sel, 0, None] + offsets, 0, w - 1)  # (m, 37) window columns, clamped to the map
+            ys = np.clip(centre[sel, 1, None] + offsets, 0, h - 1)
+            x0, y0 = int(xs.min()), int(ys.min())
+            rw = int(xs.max()) + 1 - x0
+            region = next_map[y0:int(ys.max()) + 1, x0:x0 + rw].to(self.dtype).reshape(-1, c)  # (rh * rw, C)
+            sel_t = torch.from_numpy(sel).to(self.device)
+            prod = vec[sel_t] @ region.T  # (m, rh * rw)
+            idx = ((ys - y0)[:, :, None] * rw + (xs - x0)[:, None, :]).reshape(len(sel), -1)
+            out[sel_t] = prod.gather(1, torch.from_numpy(idx).to(self.device))
+
     def _window_buffer(self, n: int, c: int, dtype: torch.dtype, name: str = "windows") -> torch.Tensor:
         """This thread's scratch block ``name`` for ``n`` gathered windows ``(n * 37, 37 * c)``, reused
         between chunks and calls (a fresh block per chunk costs page faults)."""
@@ -502,9 +532,18 @@ class DeepTracker:
         qi, ci = q.astype(np.int64), c.astype(np.int64)
         n = len(q)
         logits = torch.empty((n, WINDOW, WINDOW), dtype=torch.float32, device=self.device)
-        offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
         cx, cy = ci[:, 0], ci[:, 1]
         off_map = (cx < RADIUS) | (cx >= lw - RADIUS) | (cy < RADIUS) | (cy >= lh - RADIUS)
+        if (self.options["match_tile"] > 0 and self.device.type == "cpu" and self.dtype == torch.float32
+                and lh * lw > self.options["dense_pixels"]):
+            self._match_tiles(prev_map, next_map, qi, ci, logits.view(n, -1))
+            rows = np.flatnonzero(off_map)
+            if len(rows):
+                rows_t = torch.from_numpy(rows).to(self.device)
+                logits[rows_t] = self._off_map_masked(logits[rows_t], cx[rows], cy[rows], lh, lw)
+            peak, at = logits.flatten(1).max(1)
+            offset, _ = subpixel_peak(logits, at)
+            return c + offset.cpu().double().numpy(), logits, peak, at
         # windows on the map and windows reaching off it in separate chunks: the first kind is gathered
         # row by row (see _match), the second is masked
         for group, masked in ((np.flatnonzero(~off_map), False), (np.flatnonzero(off_map), True)):
@@ -516,11 +555,7 @@ class DeepTracker:
                 take = rows[np.minimum(np.arange(min(chunk, -(-m // 16) * 16)), m - 1)]
                 raw = self._match(prev_map, next_map, qi[take], ci[take], masked)[:m].view(m, WINDOW, WINDOW)
                 if masked:
-                    raw = raw.float()
-                    xs = torch.from_numpy(cx[rows]).to(self.device)[:, None] + offsets
-                    ys = torch.from_numpy(cy[rows]).to(self.device)[:, None] + offsets
-                    inside = ((ys >= 0) & (ys < lh))[:, :, None] & ((xs >= 0) & (xs < lw))[:, None, :]
-                    raw.masked_fill_(~inside, float("-inf"))  # window positions off the map: -inf
+                    raw = self._off_map_masked(raw.float(), cx[rows], cy[rows], lh, lw)
                 if m == rows[-1] - rows[0] + 1:  # consecutive rows: copied (to float32) in place
                     logits[rows[0]:rows[0] + m].copy_(raw)
                 else:
@@ -528,6 +563,15 @@ class DeepTracker:
         peak, at = logits.flatten(1).max(1)
         offset, _ = subpixel_peak(logits, at)
         return c + offset.cpu().double().numpy(), logits, peak, at
+
+    def _off_map_masked(self, raw: torch.Tensor, cx: np.ndarray, cy: np.ndarray, lh: int, lw: int) -> torch.Tensor:
+        """``raw`` ``(m, 37, 37)`` float32 logits with the window positions off the ``lh x lw`` map set to -inf
+        (windows around integer centres ``cx``, ``cy``; in place)."""
+        offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
+        xs = torch.from_numpy(cx).to(self.device)[:, None] + offsets
+        ys = torch.from_numpy(cy).to(self.device)[:, None] + offsets
+        inside = ((ys >= 0) & (ys < lh))[:, :, None] & ((xs >= 0) & (xs < lw))[:, None, :]
+        return raw.masked_fill_(~inside, float("-inf"))
 
     @torch.inference_mode()
     def track(self, prev_gray: np.ndarray, next_gray: np.ndarray, points: np.ndarray,

@@ -104,11 +104,12 @@ def test_heads_shapes():
 
 
 @pytest.mark.parametrize("precision", ["fp32", "mixed"])
-@pytest.mark.parametrize("dense_pixels", [0, 1 << 20], ids=["gathered", "dense"])
-def test_tracker_matching_equals_training_correlation(dense_pixels, precision):
-    """Inference scores (channels-last map, gathered or dense; fp32 maps, or fp16 maps matched in fp32)
-    are the training path's numbers on the same maps."""
-    tracker = DeepTracker(_model(), precision=precision, dense_pixels=dense_pixels)
+@pytest.mark.parametrize("dense_pixels, match_tile", [(0, 0), (0, 1), (0, 64), (1 << 20, 64)],
+                         ids=["gathered", "tiles of 1 px", "tiles", "dense"])
+def test_tracker_matching_equals_training_correlation(dense_pixels, match_tile, precision):
+    """Inference scores (channels-last map, gathered, by tiles or dense; fp32 maps, or fp16 maps matched in
+    fp32) are the training path's numbers on the same maps."""
+    tracker = DeepTracker(_model(), precision=precision, dense_pixels=dense_pixels, match_tile=match_tile)
     g = torch.Generator().manual_seed(1)
     prev_map, next_map = torch.randn(30, 40, 8, generator=g), torch.randn(30, 40, 8, generator=g)
     if precision == "mixed":  # the maps as the tracker keeps them; the reference on their values
@@ -126,10 +127,12 @@ def test_tracker_matching_equals_training_correlation(dense_pixels, precision):
     assert torch.equal(peak, logits.flatten(1).max(1).values) and torch.equal(at, logits.flatten(1).argmax(1))
 
 
-@pytest.mark.parametrize("dense_pixels", [0, 1 << 20], ids=["gathered", "dense"])
-def test_search_chunks_mixing_interior_and_border_windows(dense_pixels):
-    """Chunks of two: all windows on the map, one reaching off it, a last chunk of one."""
-    tracker = DeepTracker(_model(), precision="fp32", dense_pixels=dense_pixels, chunk=2)
+@pytest.mark.parametrize("dense_pixels, match_tile", [(0, 0), (0, 5), (0, 32), (0, 1024), (1 << 20, 64)],
+                         ids=["gathered", "tiles of 5 px", "tiles of 32 px", "one tile", "dense"])
+def test_search_chunks_mixing_interior_and_border_windows(dense_pixels, match_tile):
+    """Chunks of two: all windows on the map, one reaching off it, a last chunk of one (or tiles of
+    one to all five points)."""
+    tracker = DeepTracker(_model(), precision="fp32", dense_pixels=dense_pixels, chunk=2, match_tile=match_tile)
     g = torch.Generator().manual_seed(2)
     prev_map, next_map = torch.randn(70, 80, 8, generator=g), torch.randn(70, 80, 8, generator=g)
     query = np.array([[5, 7], [60, 50], [30, 30], [79, 69], [40, 20]])

@@ -58,6 +58,24 @@ def test_points_tracked_on_their_own_without_the_neighbour_logic(pair, points):
             assert np.abs(alone.points - among.points[:80]).max() > 10
 
 
+@pytest.mark.parametrize("precision", ["fp32", "mixed"])
+def test_tiled_matching_tracks_as_the_gathered_windows(pair, points, precision):
+    """``match_tile`` (the windows of a tile's points correlated in one product with the map region they
+    cover) gives the gathered windows' results up to the sums' rounding, with points on the image's edges."""
+    edge = np.float32([[0, 0], [899, 239], [3, 120], [450, 238], [897, 1]])
+    pts = np.concatenate([points, edge])
+    gathered = _track(DeepTracker(precision=precision, match_tile=0, dense_pixels=0), pair, pts)
+    for tile in (16, 64):
+        tracker, calls = DeepTracker(precision=precision, match_tile=tile, dense_pixels=0), []
+        by_tiles = tracker._match_tiles
+        tracker._match_tiles = lambda *a: (calls.append(len(a[2])), by_tiles(*a))
+        tiled = _track(tracker, pair, pts)
+        assert calls and max(calls) == len(pts)  # (the first level's search: every point, by tiles)
+        close = np.abs(tiled.points - gathered.points).max(1) <= 1e-3
+        assert close.mean() >= 0.995 and close[-len(edge):].all(), tile
+        assert (tiled.found == gathered.found).mean() >= 0.995
+
+
 def test_window_buffer_is_per_thread_reused_and_cleared(pair, points):
     import threading
 
@@ -621,6 +639,8 @@ def test_cuda_matches_cpu(pair, points, precision):
     ({"fallback_affine": -1.0}, "option fallback_affine: expected a finite float >= 0"),
     ({"fallback_levels": -1}, "option fallback_levels: expected an int >= 0"),
     ({"refine_levels": 1.0}, "option refine_levels: expected an int >= 0"),
+    ({"match_tile": -1}, "option match_tile: expected an int >= 0 and <= 1024"),
+    ({"match_tile": 2048}, "option match_tile: expected an int >= 0 and <= 1024"),
 ])
 def test_constructor_checks(kwargs, match):
     with pytest.raises(InputError, match=match):
