@@ -494,12 +494,13 @@ class DeepTracker:
         key = (np.clip(centre[:, 1], 0, h - 1) // t) * (w // t + 1) + np.clip(centre[:, 0], 0, w - 1) // t
         order = np.argsort(key, kind="stable")
         offsets = np.arange(-RADIUS, RADIUS + 1)
+        cols = np.clip(centre[:, 0, None] + offsets, 0, w - 1)  # (n, 37) window columns, clamped to the map
+        rows = np.clip(centre[:, 1, None] + offsets, 0, h - 1)
         for sel in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
-            xs = np.clip(centre[sel, 0, None] + offsets, 0, w - 1)  # (m, 37) window columns, clamped to the map
-            ys = np.clip(centre[sel, 1, None] + offsets, 0, h - 1)
-            x0, y0 = int(xs.min()), int(ys.min())
-            rw = int(xs.max()) + 1 - x0
-            region = next_map[y0:int(ys.max()) + 1, x0:x0 + rw].to(self.dtype).reshape(-1, c)  # (rh * rw, C)
+            xs, ys = cols[sel], rows[sel]
+            x0, y0 = int(xs[:, 0].min()), int(ys[:, 0].min())  # (columns and rows ascend along each window)
+            rw = int(xs[:, -1].max()) + 1 - x0
+            region = next_map[y0:int(ys[:, -1].max()) + 1, x0:x0 + rw].to(self.dtype).reshape(-1, c)  # (rh * rw, C)
             sel_t = torch.from_numpy(sel).to(self.device)
             prod = vec[sel_t] @ region.T  # (m, rh * rw)
             idx = ((ys - y0)[:, :, None] * rw + (xs - x0)[:, None, :]).reshape(len(sel), -1)
