@@ -501,10 +501,14 @@ class DeepTracker:
             x0, y0 = int(xs[:, 0].min()), int(ys[:, 0].min())  # (columns and rows ascend along each window)
             rw = int(xs[:, -1].max()) + 1 - x0
             region = next_map[y0:int(ys[:, -1].max()) + 1, x0:x0 + rw].to(self.dtype).reshape(-1, c)  # (rh * rw, C)
-            sel_t = torch.from_numpy(sel).to(self.device)
-            prod = vec[sel_t] @ region.T  # (m, rh * rw)
-            idx = ((ys - y0)[:, :, None] * rw + (xs - x0)[:, None, :]).reshape(len(sel), -1)
-            out[sel_t] = prod.gather(1, torch.from_numpy(idx).to(self.device))
+            m = len(sel)
+            # rows padded (repeating the last point) to a multiple of 16: the matrix product then rounds each
+            # point's row the same whatever else shares its tile (with one to three rows it takes other
+            # kernels), so a point's logits do not depend on the other points of the call
+            take = torch.from_numpy(sel[np.minimum(np.arange(-(-m // 16) * 16), m - 1)]).to(self.device)
+            prod = vec[take] @ region.T  # (m', rh * rw)
+            idx = ((ys - y0)[:, :, None] * rw + (xs - x0)[:, None, :]).reshape(m, -1)
+            out[take[:m]] = prod[:m].gather(1, torch.from_numpy(idx).to(self.device))
 
     def _window_buffer(self, n: int, c: int, dtype: torch.dtype, name: str = "windows") -> torch.Tensor:
         """This thread's scratch block ``name`` for ``n`` gathered windows ``(n * 37, 37 * c)``, reused

@@ -79,7 +79,7 @@ def test_tiled_matching_tracks_as_the_gathered_windows(pair, points, precision):
 def test_window_buffer_is_per_thread_reused_and_cleared(pair, points):
     import threading
 
-    tracker = DeepTracker(dense_pixels=0)  # every level gathered through the buffer
+    tracker = DeepTracker(dense_pixels=0, match_tile=0)  # every level gathered through the buffer
     first = _track(tracker, pair, points)
     buf = tracker._scratch.windows
     again = _track(tracker, pair, points)
