@@ -486,7 +486,8 @@ class DeepTracker:
         share a ``match_tile`` tile are correlated with the map region their windows cover in one matrix
         product, and each window's logits are read out of it, so no window is copied out of the map (on
         the CPU in fp32, 2x to 4x faster than the gathers on the shared KITTI pair's levels 0 and 1, whose
-        points crowd, in a one-off timing on a 2-core AVX2 CPU). Positions off the map hold the value at the nearest pixel on it (as ``border``)."""
+        points crowd, in a one-off timing on a 2-core AVX2 CPU). Positions off the map hold the value at the
+        nearest pixel on it (as ``border``)."""
         h, w, c = next_map.shape
         t = self.options["match_tile"]
         q = torch.from_numpy(query).to(self.device)
