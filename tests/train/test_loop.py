@@ -70,6 +70,7 @@ def test_amp_logits_stay_close_to_float32():
     assert (half - full).abs().max() <= 0.05 * full.abs().max()
 
 
+@pytest.mark.filterwarnings("ignore:--amp on .* without native bfloat16:RuntimeWarning")  # (where bf16 is emulated)
 def test_init_fine_tunes_from_a_weights_file(tmp_path):
     base = ["--batch-pairs", "2", "--points", "8", "--size", "96", "--workers", "0",
             "--channels", "8", "--out-channels", "16"]
