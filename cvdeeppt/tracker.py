@@ -541,31 +541,29 @@ class DeepTracker:
         cx, cy = ci[:, 0], ci[:, 1]
         off_map = (cx < RADIUS) | (cx >= lw - RADIUS) | (cy < RADIUS) | (cy >= lh - RADIUS)
         if (self.options["match_tile"] > 0 and self.device.type == "cpu" and self.dtype == torch.float32
-                and lh * lw > self.options["dense_pixels"]):
+                and lh * lw > self.options["dense_pixels"]):  # by tiles; windows reaching off the map masked after
             self._match_tiles(prev_map, next_map, qi, ci, logits.view(n, -1))
             rows = np.flatnonzero(off_map)
             if len(rows):
                 rows_t = torch.from_numpy(rows).to(self.device)
                 logits[rows_t] = self._off_map_masked(logits[rows_t], cx[rows], cy[rows], lh, lw)
-            peak, at = logits.flatten(1).max(1)
-            offset, _ = subpixel_peak(logits, at)
-            return c + offset.cpu().double().numpy(), logits, peak, at
-        # windows on the map and windows reaching off it in separate chunks: the first kind is gathered
-        # row by row (see _match), the second is masked
-        for group, masked in ((np.flatnonzero(~off_map), False), (np.flatnonzero(off_map), True)):
-            for a in range(0, len(group), chunk):
-                rows = group[a:a + chunk]
-                m = len(rows)
-                # padded (repeating the last point) to a multiple of 16, at most ``chunk``: few distinct
-                # shapes, so oneDNN reuses its compiled kernels instead of building new ones for every size
-                take = rows[np.minimum(np.arange(min(chunk, -(-m // 16) * 16)), m - 1)]
-                raw = self._match(prev_map, next_map, qi[take], ci[take], masked)[:m].view(m, WINDOW, WINDOW)
-                if masked:
-                    raw = self._off_map_masked(raw.float(), cx[rows], cy[rows], lh, lw)
-                if m == rows[-1] - rows[0] + 1:  # consecutive rows: copied (to float32) in place
-                    logits[rows[0]:rows[0] + m].copy_(raw)
-                else:
-                    logits.index_copy_(0, torch.from_numpy(rows).to(self.device), raw.float())
+        else:
+            # windows on the map and windows reaching off it in separate chunks: the first kind is gathered
+            # row by row (see _match), the second is masked
+            for group, masked in ((np.flatnonzero(~off_map), False), (np.flatnonzero(off_map), True)):
+                for a in range(0, len(group), chunk):
+                    rows = group[a:a + chunk]
+                    m = len(rows)
+                    # padded (repeating the last point) to a multiple of 16, at most ``chunk``: few distinct
+                    # shapes, so oneDNN reuses its compiled kernels instead of building new ones for every size
+                    take = rows[np.minimum(np.arange(min(chunk, -(-m // 16) * 16)), m - 1)]
+                    raw = self._match(prev_map, next_map, qi[take], ci[take], masked)[:m].view(m, WINDOW, WINDOW)
+                    if masked:
+                        raw = self._off_map_masked(raw.float(), cx[rows], cy[rows], lh, lw)
+                    if m == rows[-1] - rows[0] + 1:  # consecutive rows: copied (to float32) in place
+                        logits[rows[0]:rows[0] + m].copy_(raw)
+                    else:
+                        logits.index_copy_(0, torch.from_numpy(rows).to(self.device), raw.float())
         peak, at = logits.flatten(1).max(1)
         offset, _ = subpixel_peak(logits, at)
         return c + offset.cpu().double().numpy(), logits, peak, at
