@@ -488,6 +488,8 @@ class DeepTracker:
         the CPU in fp32, 2x to 4x faster than the gathers on the shared KITTI pair's levels 0 and 1, whose
         points crowd, in a one-off timing on a 2-core AVX2 CPU). Positions off the map hold the value at the
         nearest pixel on it (as ``border``)."""
+        if len(query) == 0:
+            return
         h, w, c = next_map.shape
         t = self.options["match_tile"]
         q = torch.from_numpy(query).to(self.device)
@@ -542,7 +544,7 @@ class DeepTracker:
         off_map = (cx < RADIUS) | (cx >= lw - RADIUS) | (cy < RADIUS) | (cy >= lh - RADIUS)
         if (self.options["match_tile"] > 0 and self.device.type == "cpu" and self.dtype == torch.float32
                 and lh * lw > self.options["dense_pixels"]):  # by tiles; windows reaching off the map masked after
-            self._match_tiles(prev_map, next_map, qi, ci, logits.view(n, -1))
+            self._match_tiles(prev_map, next_map, qi, ci, logits.view(n, WINDOW * WINDOW))
             rows = np.flatnonzero(off_map)
             if len(rows):
                 rows_t = torch.from_numpy(rows).to(self.device)

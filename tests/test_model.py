@@ -160,3 +160,12 @@ def test_inference_tower_equals_the_module(precision):
     for out in (tower(x), tower._plain(x)):
         assert out.shape == ref.shape
         assert (out.float() - ref).norm() <= tol * ref.norm()
+
+
+@pytest.mark.parametrize("dense_pixels, match_tile", [(0, 0), (0, 64), (1 << 20, 64)],
+                         ids=["gathered", "tiles", "dense"])
+def test_search_without_points(dense_pixels, match_tile):
+    tracker = DeepTracker(_model(), precision="fp32", dense_pixels=dense_pixels, match_tile=match_tile)
+    fmap = torch.randn(30, 40, 8, generator=torch.Generator().manual_seed(3))
+    pos, logits, peak, at = tracker._search(fmap, fmap, np.zeros((0, 2)), np.zeros((0, 2)))
+    assert pos.shape == (0, 2) and logits.shape == (0, 37, 37) and peak.shape == at.shape == (0,)
