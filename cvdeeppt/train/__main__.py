@@ -72,8 +72,12 @@ def main(argv=None) -> None:
                         "control vectors' standard deviation is drawn up to this many px (0 to 1000; a deforming "
                         "figure)")
     args = p.parse_args(argv)
-    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
-                         if hasattr(args, f.name)})
+    try:
+        cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+                             if hasattr(args, f.name)})
+    except ValueError as e:  # "field: expected ..., got ...": named as the option
+        name, _, reason = str(e).partition(": ")
+        p.error(f"argument --{name.replace('_', '-')}: {reason}")
     path = train(cfg)
     print(f"weights written to {path}")
 

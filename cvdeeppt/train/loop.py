@@ -4,6 +4,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import numbers
 import os
 import time
 import warnings
@@ -19,6 +20,10 @@ from ..tracker import _native_bf16
 from .data import HALF_RF, PairBatch, SyntheticPairs, kitti_pairs
 
 __all__ = ["TrainConfig", "train", "point_logits"]
+
+
+# smallest crop side: a query point needs its window (RADIUS) and the tower's context (HALF_RF) inside
+MIN_SIZE = 2 * (HALF_RF + RADIUS) + 1
 
 
 @dataclass
@@ -50,6 +55,39 @@ class TrainConfig:
     boundary_share: float = 0.0       # share of a layered pair's query points drawn near the layer's edge
     layer_warp: float = 0.0           # a moving layer's motion also bends (smooth field, std drawn up to this px)
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        """Refuse values the training cannot use (a ``ValueError`` naming the field), before anything runs."""
+        for name, lo in (("seed", 0), ("channels", 1), ("out_channels", 1), ("batch_pairs", 2), ("points", 1),
+                         ("size", MIN_SIZE), ("workers", 0), ("threads", 0), ("leaves", 0)):
+            _check(name, getattr(self, name), lo, None, integer=True)  # batch_pairs 2: stage 2's other pair
+        _check("sigma", self.sigma, 0.1, RADIUS)  # finer: the Gaussian target underflows to 0/0
+        _check("checkpoint_minutes", self.checkpoint_minutes, 0, None, strict=True)
+        for name in ("kitti_share", "strong_share", "blur_share", "layer_share", "flow_blur_share", "boundary_share"):
+            _check(name, getattr(self, name), 0, 1)
+        _check("layer_warp", self.layer_warp, 0, 1000)
+        for name, integer in (("steps", True), ("minutes", False), ("lr", False)):  # (a zero lr: frozen)
+            values = getattr(self, name)
+            if not (isinstance(values, (tuple, list)) and len(values) == 3):
+                raise ValueError(f"{name}: expected three values (stages 1, 2, 3), got {values!r}")
+            for v in values:
+                _check(name, v, 0, None, integer=integer)
+        if self.device not in ("cpu", "cuda", "auto"):
+            raise ValueError(f"device: expected 'cpu', 'cuda' or 'auto', got {self.device!r}")
+
+
+def _check(name: str, value, lo: float, hi: float | None, integer: bool = False, strict: bool = False) -> None:
+    """Raise a ``ValueError`` naming ``name`` unless ``value`` is a finite number (an integer with
+    ``integer``) from ``lo`` (excluded with ``strict``) to ``hi`` (``None``: no upper bound)."""
+    number = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if integer:
+        number = number and float(value).is_integer()
+    ok = number and math.isfinite(value) and (value > lo if strict else value >= lo) and (hi is None or value <= hi)
+    if not ok:
+        kind = "an integer" if integer else "a finite number"
+        bound = f"over {lo:g}" if strict else f"at least {lo:g}"
+        span = bound if hi is None else f"from {lo:g} to {hi:g}"
+        raise ValueError(f"{name}: expected {kind} {span}, got {value!r}")
 
 
 def point_logits(model: DeepPT, batch: PairBatch, device: torch.device, shuffle_windows: bool = False,

@@ -126,3 +126,30 @@ def test_bad_shares_and_warp_name_the_option(tmp_path, capsys, option, value):
     err = capsys.readouterr().err
     assert f"argument {option}" in err and repr(value) in err
     assert not (tmp_path / "r").exists()  # refused before anything ran
+
+
+@pytest.mark.parametrize("option, value, says", [
+    ("--points", "0", "an integer at least 1"), ("--sigma", "0", "from 0.1 to 18"), ("--sigma", "nan", "finite"),
+    ("--size", "54", "at least 55"), ("--channels", "0", "at least 1"), ("--out-channels", "-2", "at least 1"),
+    ("--batch-pairs", "1", "at least 2"), ("--workers", "-1", "at least 0"), ("--threads", "-1", "at least 0"),
+    ("--seed", "-3", "at least 0"), ("--leaves", "-1", "at least 0"), ("--minutes", "nan,1,1", "finite"),
+    ("--minutes", "1,-1,1", "at least 0"), ("--lr", "-1e-3,1e-3,1e-3", "at least 0"),
+    ("--lr", "1e-3,inf,1e-3", "finite"), ("--steps", "1,-1,1", "at least 0")])
+def test_bad_sizes_counts_and_rates_name_the_option(tmp_path, capsys, option, value, says):
+    """Values the training cannot use (a zero sigma or no points gave NaN weights) are refused up front."""
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "r"), f"{option}={value}"])
+    err = capsys.readouterr().err
+    assert f"argument {option}: expected" in err and says in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_config_refuses_bad_values_through_the_api():
+    from cvdeeppt.train import TrainConfig
+
+    for kwargs, says in [(dict(points=0), "points:"), (dict(steps=(1, 2)), "steps: expected three"),
+                         (dict(layer_share=2.0), "layer_share:"), (dict(device="tpu"), "device:"),
+                         (dict(size=80.5), "size:"), (dict(amp=True, checkpoint_minutes=0), "checkpoint_minutes:")]:
+        with pytest.raises(ValueError, match=says):
+            TrainConfig(**kwargs)
+    assert TrainConfig(size=55, batch_pairs=2, sigma=0.1).size == 55  # the smallest that works
