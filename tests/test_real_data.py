@@ -8,26 +8,45 @@ import numpy as np
 import pytest
 
 from compare.benchmark import evaluate, load_methods
+from compare.methods import LK_PARAMS, to_gray
 from compare.datasets.io import read_flo, read_mask
 from compare.datasets.kitti import read_kitti
 from compare.datasets.sintel import read_sintel
 
-from cvdeeppt import calcOpticalFlowDeep, goodFeaturesToTrackDeep
+from cvdeeppt import DeepTracker, calcOpticalFlowDeep, goodFeaturesToTrackDeep
+
+
+# each packaged model in both precisions that precision="auto" picks on some CPU: "bf16" (native on CPUs with
+# AVX512-BF16 or AMX, emulated elsewhere) and "mixed" (the fp32 tower; CPUs without native bf16). A target is
+# met where it holds in both: a result one CPU's rounding puts on the bar and another's under it is not met.
+MODELS = {"deep": "deeppt", "deep_fast": "deeppt_fast"}
+PRECISIONS = ("bf16", "mixed")
+
+
+def _method(model, precision):
+    """A benchmark method (``compare``'s ``deep`` protocol and lk_track's parameters) for ``model`` in
+    ``precision``."""
+    tracker = DeepTracker(model, precision=precision)
+
+    def track(prev, next, pts):
+        r = tracker.track(to_gray(prev), to_gray(next), pts.reshape(-1, 2), None, LK_PARAMS["maxLevel"],
+                          LK_PARAMS["winSize"], LK_PARAMS["criteria"])
+        return r.points, r.found, 0.0
+    return track
 
 
 @pytest.fixture(scope="module")
 def results(shared_data):
     datasets = [read_kitti(shared_data / "kitti2015")] + read_sintel(shared_data / "sintel")
-    methods, unavailable = load_methods(MODELS + ["klt_fb", "dis"])
+    methods, unavailable = load_methods(["klt_fb", "dis"])
     assert not unavailable, unavailable
+    methods.update({f"{m}/{p}": _method(model, p) for m, model in MODELS.items() for p in PRECISIONS})
     out, failed = evaluate(datasets, methods, points=1000, seed=0, progress=False)
     assert not failed, failed
     return {r.name: r.metrics["all"] for r in out}
 
 
 DATASETS = ["kitti2015_occ", "sintel_clean", "sintel_final"]
-# model="deeppt", model="deeppt_fast", and deeppt in precision="mixed" (what CPUs without native bf16 run)
-MODELS = ["deep", "deep_fast", "deep_mixed"]
 
 
 def _xfail(reasons):
@@ -38,16 +57,22 @@ def _xfail(reasons):
 
 
 def _acc(results, name):
-    return {m: [100 * results[name][m][f"acc{k}"] for k in (1, 2, 3)] for m in MODELS + ["klt_fb", "dis"]}
+    """% within 1 / 2 / 3 px per method; for a model, the lower of its two precisions' at each."""
+    r = results[name]
+    acc = {m: [100 * r[m][f"acc{k}"] for k in (1, 2, 3)] for m in ("klt_fb", "dis")}
+    acc.update({m: [min(100 * r[f"{m}/{p}"][f"acc{k}"] for p in PRECISIONS) for k in (1, 2, 3)] for m in MODELS})
+    return acc
 
 
 @_xfail({
-    ("deep", "sintel_final"): "measured deep 75.9/87.3 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep", "sintel_final"):
+        "measured deep 75.9/87.3 % (bf16), 75.6/86.8 % (mixed) vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
     ("deep_fast", "sintel_clean"):
-        "measured deep_fast 79.07/87.1 % vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep_fast", "sintel_final"): "measured deep_fast 75.9/87.1 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep_mixed", "sintel_final"):
-        "measured deep_mixed 75.6/86.8 % vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+        "measured deep_fast 79.10/87.2 % (bf16 on an AVX512-BF16 CPU: 2373 of 3000 points at 1 px, on the bar; "
+        "79.07 on an AMX CPU), 78.67/85.5 % (mixed) vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+    ("deep_fast", "sintel_final"):
+        "measured deep_fast 75.9/87.1 % (bf16), 75.8/86.9 % (mixed) vs KLT-FB 66.7/80.9 % at 1/3 px, "
+        "target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, method, name):
     a = _acc(results, name)
@@ -62,9 +87,9 @@ def test_beats_dis(results, method, name):
 
 @_xfail({})
 def test_kept_points_are_right(results, method, name):
-    m = results[name][method]
-    assert m["kept"] > 0.3, m
-    assert m["acc3_kept"] >= 0.95, m
+    for p in PRECISIONS:
+        m = results[name][f"{method}/{p}"]
+        assert m["kept"] > 0.3 and m["acc3_kept"] >= 0.95, (p, m)
 
 
 @pytest.mark.parametrize("model", ["deeppt", "deeppt_fast"])
