@@ -231,7 +231,9 @@ def train(cfg: TrainConfig) -> str:
         log(stage=stage, done=True, steps=state["step"], seconds=round(state["seconds"][stage - 1], 1),
             **{k: round(v, 4) for k, v in stats.items()})
         state["stage"], state["step"] = stage + 1, 0
-        _save_checkpoint(ckpt_path, model, opt, state)
+        # no optimizer state: the next stage trains other parameters with a fresh optimizer (a resume there
+        # loading this stage's moments into it failed on their shapes)
+        _save_checkpoint(ckpt_path, model, None, state)
 
     weights = os.path.join(cfg.out, "deeppt.pt")
     model.eval()
@@ -245,8 +247,10 @@ def train(cfg: TrainConfig) -> str:
 
 
 def _save_checkpoint(path: str, model, opt, state) -> None:
+    """Model, optimizer (``None`` between stages) and progress, written atomically."""
     tmp = path + ".tmp"
-    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "state": state}, tmp)
+    torch.save({"model": model.state_dict(), "optimizer": None if opt is None else opt.state_dict(), "state": state},
+               tmp)
     os.replace(tmp, path)
 
 

@@ -32,6 +32,35 @@ def test_three_stages_resume_and_load(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_resume_at_a_stage_boundary(tmp_path, monkeypatch):
+    """A run stopped right after a stage ended (its checkpoint says: next stage, step 0) resumes that
+    stage with its own optimizer: it trains the next head and leaves the frozen parts as they were."""
+    import cvdeeppt.train.loop as loop
+
+    out = tmp_path / "run"
+    args = ["--out", str(out), "--steps", "2,2,2", "--batch-pairs", "2", "--points", "16", "--size", "96",
+            "--workers", "0", "--channels", "8", "--out-channels", "16"]
+    step = loop._stage_step
+
+    def stop_at_stage_3(stage, *a, **k):
+        if stage == 3:
+            raise KeyboardInterrupt  # as a user's Ctrl-C (or a kill) right after stage 2's checkpoint
+        return step(stage, *a, **k)
+
+    monkeypatch.setattr(loop, "_stage_step", stop_at_stage_3)
+    with pytest.raises(KeyboardInterrupt):
+        main(args)
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ck["state"]["stage"] == 3 and ck["state"]["step"] == 0
+    monkeypatch.setattr(loop, "_stage_step", step)
+    main(args)
+    log = [json.loads(line) for line in open(out / "train.log")]
+    assert [(r["stage"], r["steps"]) for r in log if r.get("done")] == [(1, 2), (2, 2), (3, 2)]
+    final = torch.load(out / "deeppt.pt", weights_only=True)["state_dict"]
+    for k, v in ck["model"].items():
+        assert torch.equal(final[k], v) != k.startswith("detector."), k  # only the detector head trained
+
+
 def test_kitti_root_mixes_real_flow(tmp_path):
     root = write_kitti_fixture(tmp_path / "kitti")
     out = tmp_path / "run"
