@@ -189,7 +189,9 @@ def train(cfg: TrainConfig) -> str:
             continue
         params = {1: model.tower.parameters(), 2: model.score.parameters(), 3: model.detector.parameters()}[stage]
         opt = torch.optim.Adam(params, lr=cfg.lr[stage - 1])
-        if opt_state is not None and state["stage"] == stage:
+        # (at a stage's step 0 a checkpoint holds no moments of this stage: older versions wrote the finished
+        # stage's there, which do not fit this stage's parameters)
+        if opt_state is not None and state["stage"] == stage and state["step"] > 0:
             opt.load_state_dict(opt_state)
         opt_state = None
         data = SyntheticPairs(cfg.batch_pairs, cfg.points, cfg.size, seed=cfg.seed * 1000 + stage,

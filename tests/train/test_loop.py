@@ -32,9 +32,11 @@ def test_three_stages_resume_and_load(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_resume_at_a_stage_boundary(tmp_path, monkeypatch):
+@pytest.mark.parametrize("old_style", [False, True])
+def test_resume_at_a_stage_boundary(tmp_path, monkeypatch, old_style):
     """A run stopped right after a stage ended (its checkpoint says: next stage, step 0) resumes that
-    stage with its own optimizer: it trains the next head and leaves the frozen parts as they were."""
+    stage with its own optimizer: it trains the next head and leaves the frozen parts as they were;
+    also from such a checkpoint written by an earlier version, with the finished stage's optimizer."""
     import cvdeeppt.train.loop as loop
 
     out = tmp_path / "run"
@@ -51,7 +53,14 @@ def test_resume_at_a_stage_boundary(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         main(args)
     ck = torch.load(out / "checkpoint.pt", weights_only=True)
-    assert ck["state"]["stage"] == 3 and ck["state"]["step"] == 0
+    assert ck["state"]["stage"] == 3 and ck["state"]["step"] == 0 and ck["optimizer"] is None
+    if old_style:  # as earlier versions wrote it: the finished stage's optimizer (the score head's moments)
+        model = DeepPT(8, 16)
+        model.load_state_dict(ck["model"])
+        opt = torch.optim.Adam(model.score.parameters())
+        model.score(torch.rand(3, 37, 37), torch.rand(3)).sum().backward()
+        opt.step()
+        torch.save({**ck, "optimizer": opt.state_dict()}, out / "checkpoint.pt")
     monkeypatch.setattr(loop, "_stage_step", step)
     main(args)
     log = [json.loads(line) for line in open(out / "train.log")]
