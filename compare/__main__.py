@@ -22,7 +22,8 @@ from tqdm import tqdm
 
 from .benchmark import evaluate, load_methods
 from .datasets import DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, write_default
-from .methods import DEFAULT_METHODS, LK_PARAMS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable, set_deep_weights
+from .methods import (DEFAULT_METHODS, LK_PARAMS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable, set_deep_options,
+                      set_deep_weights)
 from .report import markdown_tables, write_outputs
 
 __all__ = ["main", "build_parser", "DEFAULT_POINTS", "DEFAULT_POINTS_EMBEDDED"]
@@ -75,6 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", metavar="FILE", default=None,
                    help="Deep-PT weights file (deeppt.pt from python -m cvdeeppt.train) for deep and its variants, "
                         "not deep_fast (default: the packaged weights)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a Deep-PT tracker option (cvdeeppt.DEFAULTS) for deep, deep_fast and the variants, which keep "
+                        "their own change; may be given several times (e.g. klt_hypothesis=true, fb_check=0, "
+                        "scales=0.8,1.25; scales= for none)")
     p.add_argument("--max-motion", type=float, default=18.0, metavar="PX",
                    help="bound of the small-motion subset (default 18 px, the paper's training range)")
     p.add_argument("--points", type=int, default=None, metavar="N",
@@ -124,6 +129,35 @@ def _read_all(args) -> list:
     return datasets
 
 
+def _parse_option(text: str) -> tuple:
+    """``KEY=VALUE`` -> ``(key, value)``, the value read as the kind of ``cvdeeppt.DEFAULTS[key]`` (its range
+    is the tracker's to check); a ``ValueError`` says what is wrong."""
+    key, sep, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key:
+        raise ValueError("expected KEY=VALUE")
+    from cvdeeppt import DEFAULTS
+
+    if key not in DEFAULTS:
+        raise ValueError(f"unknown option {key!r}; known: {', '.join(sorted(DEFAULTS))}")
+    default = DEFAULTS[key]
+    if isinstance(default, bool):
+        word = raw.lower()
+        if word in ("true", "1", "yes", "on", "false", "0", "no", "off"):
+            return key, word in ("true", "1", "yes", "on")
+        raise ValueError(f"expected true or false, got {raw!r}")
+    kinds = ((tuple, "comma-separated factors (nothing for none)", lambda v: tuple(float(f) for f in v.split(",")
+                                                                                    if f.strip())),
+             (str, "", str), (int, "an integer", int), (float, "a number", float))
+    for kind, expected, read in kinds:
+        if isinstance(default, kind):
+            try:
+                return key, read(raw)
+            except ValueError:
+                raise ValueError(f"expected {expected}, got {raw!r}") from None
+    raise ValueError(f"option {key!r} cannot be set from the command line")
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Run the benchmark; returns the exit status (0 ok, 1 nothing could run, 2 bad arguments)."""
     args = build_parser().parse_args(argv)
@@ -161,8 +195,30 @@ def _run(args, argv) -> int:
     if args.max_level is not None and not 0 <= args.max_level <= 16:
         _log.error("--max-level: expected 0 to 16, got %d", args.max_level)
         return 2
+    options = {}
+    for text in args.option:
+        try:
+            key, value = _parse_option(text)
+        except ImportError as e:
+            _log.error("--option %s: needs cvdeeppt, which does not import (%s)", text, e)
+            return 2
+        except ValueError as e:
+            _log.error("--option %s: %s", text, e)
+            return 2
+        options[key] = value
     points = args.points or (DEFAULT_POINTS if given else DEFAULT_POINTS_EMBEDDED)
     weights = None
+    if options and not any(m.startswith("deep") for m in args.methods):
+        _log.warning("--option: no Deep-PT method among --methods, so the options are not used")
+        options = {}
+    if options:
+        try:
+            set_deep_options(options)
+        except MethodUnavailable:
+            options = {}  # load_methods reports it
+        except Exception as e:  # a value the tracker refuses: its message names the option
+            _log.error("--option: %s", e)
+            return 2
     runs_deep = any(m.startswith("deep") and m not in PACKAGED_MODELS for m in args.methods)  # what --weights changes
     if args.weights is not None and not runs_deep:
         _log.warning("--weights %s: neither deep nor a variant of it among --methods, so it is not used",
@@ -184,14 +240,16 @@ def _run(args, argv) -> int:
     if args.max_level is not None:
         LK_PARAMS["maxLevel"] = args.max_level
     try:
-        return _run_with(args, argv, t0, given, points, weights)
+        return _run_with(args, argv, t0, given, points, weights, options)
     finally:
         LK_PARAMS.update(saved)  # later callers of compare.methods get the defaults again
+        if options:
+            set_deep_options(None)
         if weights is not None and weights["path"] is not None:
             set_deep_weights(None)  # later callers of compare.methods get the packaged weights again
 
 
-def _run_with(args, argv, t0, given, points, weights) -> int:
+def _run_with(args, argv, t0, given, points, weights, options) -> int:
     methods, unavailable = load_methods(args.methods)
     if not methods:
         _log.error("no method can run (%s)", "; ".join(unavailable.values()))
@@ -216,6 +274,7 @@ def _run_with(args, argv, t0, given, points, weights) -> int:
         "failed": failed,
         "deep_weights": weights,
         "deep_fast_weights": _packaged_weights(PACKAGED_MODELS["deep_fast"]) if "deep_fast" in methods else None,
+        "deep_options": {k: list(v) if isinstance(v, tuple) else v for k, v in options.items()},
         "points": points, "seed": args.seed, "max_motion": args.max_motion, "kitti_gt": args.kitti_gt,
         "lk_params": {"winSize": list(LK_PARAMS["winSize"]), "maxLevel": LK_PARAMS["maxLevel"],
                       "criteria": list(LK_PARAMS["criteria"])},

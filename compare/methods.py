@@ -36,6 +36,8 @@ deep_raw, deep_init, deep_own, deep_median, deep_noscale, deep_novote, deep_mixe
     ``deep_mixed`` in ``precision="mixed"`` (the fp32 tower and matching, feature maps kept in fp16:
     what ``deep`` runs on CPUs without native bf16).
     Not run unless asked for with ``--methods``.
+    Every Deep-PT method takes the ``DeepTracker`` options given to :func:`set_deep_options`
+    (``--option`` on the command line); a variant's own change wins over them.
 dis
     ``cv2.DISOpticalFlow`` (preset MEDIUM) dense flow on the gray images, sampled bilinearly at the
     points; status is True for finite points inside the image.
@@ -50,7 +52,8 @@ import cv2
 import numpy as np
 
 __all__ = ["DEFAULT_METHODS", "LK_PARAMS", "METHOD_NAMES", "PACKAGED_MODELS", "MethodUnavailable", "get_method",
-           "to_gray", "track_klt", "track_klt_fb", "track_dis", "track_deep", "track_deep_fast"]
+           "set_deep_options", "set_deep_weights", "to_gray", "track_klt", "track_klt_fb", "track_dis", "track_deep",
+           "track_deep_fast"]
 
 #: KLT parameters. OpenCV's ``lk_track.py`` uses ``winSize=(15, 15), maxLevel=2``; the project's
 #: measured reference numbers (KLT 69.5 / 73.3 / 74.5 % at 1 / 2 / 3 px on the shared KITTI pair,
@@ -155,9 +158,11 @@ def track_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
 
     cvdeeppt caches the features of ``next`` by image content, so a call whose ``prev`` was the
     previous call's ``next`` reuses them, as it would in a tracking loop; each benchmark pair is
-    timed on its first call. Raises :class:`MethodUnavailable` when cvdeeppt does not import.
+    timed on its first call. With options set (:func:`set_deep_options`) it runs through a
+    ``cvdeeppt.DeepTracker`` built with them (the same computation). Raises :class:`MethodUnavailable`
+    when cvdeeppt does not import.
     """
-    return _call_deep(prev, next, pts, _DEEP_MODEL["model"])
+    return _call_deep(prev, next, pts, _DEEP_MODEL["model"], "deep")
 
 
 #: methods that always run packaged weights (``--weights`` does not change them): method -> model name
@@ -166,11 +171,13 @@ PACKAGED_MODELS = {"deep_fast": "deeppt_fast"}
 
 def track_deep_fast(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     """:func:`track_deep` with the packaged lighter model ``"deeppt_fast"``."""
-    return _call_deep(prev, next, pts, PACKAGED_MODELS["deep_fast"])
+    return _call_deep(prev, next, pts, PACKAGED_MODELS["deep_fast"], "deep_fast")
 
 
-def _call_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray, model) -> Result:
+def _call_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray, model, name: str) -> Result:
     fn = _import_deep()
+    if _DEEP_OPTIONS:  # options reach the tracker through DeepTracker, which calcOpticalFlowDeep runs with defaults
+        return _track_with(name, model, {}, prev, next, pts)
     pts = _check_pts(pts)
     g0, g1 = to_gray(prev), to_gray(next)
     t0 = time.perf_counter()
@@ -184,9 +191,12 @@ def _call_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray, model) -> Re
 _ABLATIONS = {"deep_raw": dict(refine=False), "deep_init": dict(keep_initial=True), "deep_own": dict(fallback=False),
               "deep_median": dict(fallback_affine=0.0), "deep_noscale": dict(scales=()),
               "deep_novote": dict(scale_votes=0), "deep_mixed": dict(precision="mixed")}
+# the DeepTracker of each method run through one (the variants; deep and deep_fast while options are set)
 _ABLATION_TRACKERS: Dict[str, object] = {}
 # the weights of deep and its variants: the packaged ones, or a file given to set_deep_weights
 _DEEP_MODEL: Dict[str, object] = {"model": "deeppt", "path": None, "sha256": None}
+# DeepTracker options (cvdeeppt.DEFAULTS overrides) of every Deep-PT method, see set_deep_options
+_DEEP_OPTIONS: Dict[str, object] = {}
 
 
 def set_deep_weights(path: Optional[str]) -> Dict[str, Optional[str]]:
@@ -211,20 +221,45 @@ def set_deep_weights(path: Optional[str]) -> Dict[str, Optional[str]]:
     return {"path": _DEEP_MODEL["path"], "sha256": _DEEP_MODEL["sha256"]}
 
 
+def set_deep_options(options: Optional[Dict[str, object]]) -> Dict[str, object]:
+    """Run every Deep-PT method (``deep``, ``deep_fast`` and the variants) with these
+    ``cvdeeppt.DEFAULTS`` overrides (a variant's own change wins over them); ``None`` or ``{}``: the
+    defaults. Returns a copy of what is used.
+
+    Raises ``cvdeeppt.InputError`` for an unknown option or a value the tracker refuses (its own
+    check, which names the option), and :class:`MethodUnavailable` when cvdeeppt does not import.
+    """
+    _import_deep()
+    from cvdeeppt.tracker import _check_options
+
+    options = dict(options or {})
+    _check_options(options)
+    _DEEP_OPTIONS.clear()
+    _DEEP_OPTIONS.update(options)
+    _ABLATION_TRACKERS.clear()
+    return dict(_DEEP_OPTIONS)
+
+
+def _track_with(name: str, model, changes: Dict[str, object], prev: np.ndarray, next: np.ndarray,
+                pts: np.ndarray) -> Result:
+    """Method ``name`` through its ``DeepTracker`` (``model``, the options, then ``changes``), built once."""
+    _import_deep()
+    import cvdeeppt
+
+    if name not in _ABLATION_TRACKERS:
+        _ABLATION_TRACKERS[name] = cvdeeppt.DeepTracker(model, **{**_DEEP_OPTIONS, **changes})
+    tracker = _ABLATION_TRACKERS[name]
+    pts = _check_pts(pts)
+    g0, g1 = to_gray(prev), to_gray(next)
+    t0 = time.perf_counter()
+    r = tracker.track(g0, g1, pts.reshape(-1, 2), None, LK_PARAMS["maxLevel"], LK_PARAMS["winSize"],
+                      LK_PARAMS["criteria"])
+    return r.points, r.found, time.perf_counter() - t0
+
+
 def _track_ablation(name: str) -> Callable[..., Result]:
     def track(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
-        _import_deep()
-        import cvdeeppt
-
-        if name not in _ABLATION_TRACKERS:
-            _ABLATION_TRACKERS[name] = cvdeeppt.DeepTracker(_DEEP_MODEL["model"], **_ABLATIONS[name])
-        tracker = _ABLATION_TRACKERS[name]
-        pts = _check_pts(pts)
-        g0, g1 = to_gray(prev), to_gray(next)
-        t0 = time.perf_counter()
-        r = tracker.track(g0, g1, pts.reshape(-1, 2), None, LK_PARAMS["maxLevel"], LK_PARAMS["winSize"],
-                          LK_PARAMS["criteria"])
-        return r.points, r.found, time.perf_counter() - t0
+        return _track_with(name, _DEEP_MODEL["model"], _ABLATIONS[name], prev, next, pts)
 
     track.__doc__ = f"``{name}``: a variant of ``deep``, see the module docstring."
     return track

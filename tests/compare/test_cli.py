@@ -296,3 +296,43 @@ def test_bad_lk_params_name_the_argument(tmp_path, chairs_root, capsys, args):
                  "--no-progress"]) == 2
     assert args[0] in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@needs_deep
+def test_options_reach_every_deep_method_and_run_json(tmp_path, chairs_root):
+    """``--option refine=false`` makes deep what deep_raw is (deep_fast too changes), run.json records
+    it, and the run leaves the defaults to later callers."""
+    runs = {}
+    for name, extra in (("plain", []), ("options", ["--option", "refine=false", "--option", "precision=mixed"])):
+        out = tmp_path / name
+        assert main(["--chairs", str(chairs_root), "--methods", "deep,deep_fast,deep_raw", "--points", "40",
+                     "--out", str(out), "--no-progress"] + extra) == 0
+        runs[name] = (_results(out)["chairs"]["all"], json.loads((out / "run.json").read_text())["deep_options"])
+    plain, options = runs["plain"][0], runs["options"][0]
+    assert plain["deep"]["median_epe"] != plain["deep_raw"]["median_epe"]  # the refinement moves points here
+    for k in ("median_epe", "acc1", "acc3", "kept"):
+        assert options["deep"][k] == options["deep_raw"][k], k
+    assert options["deep_fast"]["median_epe"] != plain["deep_fast"]["median_epe"]
+    assert runs["options"][1] == {"refine": False, "precision": "mixed"} and runs["plain"][1] == {}
+    assert methods_mod._DEEP_OPTIONS == {} and methods_mod._ABLATION_TRACKERS == {}
+
+
+@pytest.mark.parametrize("text,says", [
+    ("refine", "KEY=VALUE"), ("=1", "KEY=VALUE"), ("nosuch=1", "unknown option 'nosuch'"),
+    ("refine=maybe", "expected true or false"), ("neighbours=2.5", "expected an integer"),
+    ("fb_check=far", "expected a number"), ("scales=0.8,x", "comma-separated factors"),
+    ("score_threshold=-1", "score_threshold"), ("precision=fp8", "precision"), ("scales=1", "scales")])
+def test_bad_option_names_the_argument(tmp_path, chairs_root, capsys, text, says):
+    assert main(["--chairs", str(chairs_root), "--methods", "deep", "--option", text, "--out", str(tmp_path / "o"),
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "--option" in err and says in err, err
+    assert not (tmp_path / "o").exists() and methods_mod._DEEP_OPTIONS == {}
+
+
+def test_options_without_a_deep_method_are_not_used(tmp_path, chairs_root, capsys):
+    out = tmp_path / "o"
+    assert main(["--chairs", str(chairs_root), "--methods", "klt", "--option", "refine=false", "--points", "20",
+                 "--out", str(out), "--no-progress"]) == 0
+    assert "no Deep-PT method among --methods" in capsys.readouterr().err
+    assert json.loads((out / "run.json").read_text())["deep_options"] == {}
