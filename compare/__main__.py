@@ -230,6 +230,8 @@ def _run(args, argv) -> int:
             weights = None  # load_methods reports it
         except Exception as e:  # a file that is not a Deep-PT weights file: say so, run nothing
             _log.error("--weights %s: %s", args.weights, e)
+            if options:
+                set_deep_options(None)  # later callers of compare.methods get the defaults
             return 2
     saved = dict(LK_PARAMS)
     if args.criteria is not None:

@@ -253,9 +253,10 @@ def test_weights_leave_deep_fast_alone_and_run_json_records_its_sha(tmp_path, ch
 def test_bad_weights_file_names_the_argument(tmp_path, chairs_root, capsys):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a weights file")
-    assert main(["--chairs", str(chairs_root), "--methods", "deep", "--weights", str(bad),
+    assert main(["--chairs", str(chairs_root), "--methods", "deep", "--weights", str(bad), "--option", "fb_check=2",
                  "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     assert "--weights" in capsys.readouterr().err
+    assert methods_mod._DEEP_OPTIONS == {}  # the options given with it do not outlive the run
 
 
 def test_lk_params_reach_every_lucas_kanade_call_and_run_json(tmp_path, chairs_root, monkeypatch):
