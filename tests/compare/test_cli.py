@@ -318,6 +318,7 @@ def test_options_reach_every_deep_method_and_run_json(tmp_path, chairs_root):
     assert methods_mod._DEEP_OPTIONS == {} and methods_mod._ABLATION_TRACKERS == {}
 
 
+@needs_deep
 @pytest.mark.parametrize("text,says", [
     ("refine", "KEY=VALUE"), ("=1", "KEY=VALUE"), ("nosuch=1", "unknown option 'nosuch'"),
     ("refine=maybe", "expected true or false"), ("neighbours=2.5", "expected an integer"),
@@ -331,6 +332,7 @@ def test_bad_option_names_the_argument(tmp_path, chairs_root, capsys, text, says
     assert not (tmp_path / "o").exists() and methods_mod._DEEP_OPTIONS == {}
 
 
+@needs_deep  # (the options are read against cvdeeppt.DEFAULTS)
 def test_options_without_a_deep_method_are_not_used(tmp_path, chairs_root, capsys):
     out = tmp_path / "o"
     assert main(["--chairs", str(chairs_root), "--methods", "klt", "--option", "refine=false", "--points", "20",
