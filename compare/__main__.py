@@ -22,8 +22,8 @@ from tqdm import tqdm
 
 from .benchmark import evaluate, load_methods
 from .datasets import DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, write_default
-from .methods import (DEFAULT_METHODS, LK_PARAMS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable, set_deep_options,
-                      set_deep_weights)
+from .methods import (DEFAULT_METHODS, LK_PARAMS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable,
+                      parse_deep_option, set_deep_options, set_deep_weights)
 from .report import markdown_tables, write_outputs
 
 __all__ = ["main", "build_parser", "DEFAULT_POINTS", "DEFAULT_POINTS_EMBEDDED"]
@@ -129,35 +129,6 @@ def _read_all(args) -> list:
     return datasets
 
 
-def _parse_option(text: str) -> tuple:
-    """``KEY=VALUE`` -> ``(key, value)``, the value read as the kind of ``cvdeeppt.DEFAULTS[key]`` (its range
-    is the tracker's to check); a ``ValueError`` says what is wrong."""
-    key, sep, raw = text.partition("=")
-    key, raw = key.strip(), raw.strip()
-    if not sep or not key:
-        raise ValueError("expected KEY=VALUE")
-    from cvdeeppt import DEFAULTS
-
-    if key not in DEFAULTS:
-        raise ValueError(f"unknown option {key!r}; known: {', '.join(sorted(DEFAULTS))}")
-    default = DEFAULTS[key]
-    if isinstance(default, bool):
-        word = raw.lower()
-        if word in ("true", "1", "yes", "on", "false", "0", "no", "off"):
-            return key, word in ("true", "1", "yes", "on")
-        raise ValueError(f"expected true or false, got {raw!r}")
-    kinds = ((tuple, "comma-separated factors (nothing for none)", lambda v: tuple(float(f) for f in v.split(",")
-                                                                                    if f.strip())),
-             (str, "", str), (int, "an integer", int), (float, "a number", float))
-    for kind, expected, read in kinds:
-        if isinstance(default, kind):
-            try:
-                return key, read(raw)
-            except ValueError:
-                raise ValueError(f"expected {expected}, got {raw!r}") from None
-    raise ValueError(f"option {key!r} cannot be set from the command line")
-
-
 def main(argv: Optional[List[str]] = None) -> int:
     """Run the benchmark; returns the exit status (0 ok, 1 nothing could run, 2 bad arguments)."""
     args = build_parser().parse_args(argv)
@@ -198,7 +169,7 @@ def _run(args, argv) -> int:
     options = {}
     for text in args.option:
         try:
-            key, value = _parse_option(text)
+            key, value = parse_deep_option(text)
         except ImportError as e:
             _log.error("--option %s: needs cvdeeppt, which does not import (%s)", text, e)
             return 2

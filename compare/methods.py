@@ -52,8 +52,8 @@ import cv2
 import numpy as np
 
 __all__ = ["DEFAULT_METHODS", "LK_PARAMS", "METHOD_NAMES", "PACKAGED_MODELS", "MethodUnavailable", "get_method",
-           "set_deep_options", "set_deep_weights", "to_gray", "track_klt", "track_klt_fb", "track_dis", "track_deep",
-           "track_deep_fast"]
+           "parse_deep_option", "set_deep_options", "set_deep_weights", "to_gray", "track_klt", "track_klt_fb",
+           "track_dis", "track_deep", "track_deep_fast"]
 
 #: KLT parameters. OpenCV's ``lk_track.py`` uses ``winSize=(15, 15), maxLevel=2``; the project's
 #: measured reference numbers (KLT 69.5 / 73.3 / 74.5 % at 1 / 2 / 3 px on the shared KITTI pair,
@@ -238,6 +238,36 @@ def set_deep_options(options: Optional[Dict[str, object]]) -> Dict[str, object]:
     _DEEP_OPTIONS.update(options)
     _ABLATION_TRACKERS.clear()
     return dict(_DEEP_OPTIONS)
+
+
+def parse_deep_option(text: str) -> tuple:
+    """``KEY=VALUE`` (``--option``) -> ``(key, value)``, the value read as the kind of ``cvdeeppt.DEFAULTS[key]``
+    (its range is the tracker's to check, see :func:`set_deep_options`); a ``ValueError`` says what is wrong,
+    an ``ImportError`` that cvdeeppt does not import."""
+    key, sep, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key:
+        raise ValueError("expected KEY=VALUE")
+    from cvdeeppt import DEFAULTS
+
+    if key not in DEFAULTS:
+        raise ValueError(f"unknown option {key!r}; known: {', '.join(sorted(DEFAULTS))}")
+    default = DEFAULTS[key]
+    if isinstance(default, bool):
+        word = raw.lower()
+        if word in ("true", "1", "yes", "on", "false", "0", "no", "off"):
+            return key, word in ("true", "1", "yes", "on")
+        raise ValueError(f"expected true or false, got {raw!r}")
+    kinds = ((tuple, "comma-separated factors (nothing for none)", lambda v: tuple(float(f) for f in v.split(",")
+                                                                                    if f.strip())),
+             (str, "", str), (int, "an integer", int), (float, "a number", float))
+    for kind, expected, read in kinds:
+        if isinstance(default, kind):
+            try:
+                return key, read(raw)
+            except ValueError:
+                raise ValueError(f"expected {expected}, got {raw!r}") from None
+    raise ValueError(f"option {key!r} cannot be set from the command line")
 
 
 def _track_with(name: str, model, changes: Dict[str, object], prev: np.ndarray, next: np.ndarray,

@@ -19,7 +19,9 @@ frames, so a busy moment slows them all; the ratios are what to read. Both packa
    model and precision.
 
 Frames are rendered (``compare.datasets.synthetic``: a KITTI-like street scene, zoomed a little
-more each frame); ``--kitti ROOT`` takes the first KITTI pair's left image instead.
+more each frame); ``--kitti ROOT`` takes the first KITTI pair's left image instead. ``--option
+KEY=VALUE`` (as ``python -m compare``'s) builds every Deep-PT tracker of the run with that option
+(the stage table's and the memory runs' precisions stay theirs).
 """
 from __future__ import annotations
 
@@ -39,7 +41,8 @@ import numpy as np
 from tqdm import tqdm
 
 from .datasets.synthetic import render_kitti_pair
-from .methods import LK_PARAMS, PACKAGED_MODELS, MethodUnavailable, get_method
+from . import methods as _methods
+from .methods import LK_PARAMS, PACKAGED_MODELS, MethodUnavailable, get_method, parse_deep_option, set_deep_options
 
 __all__ = ["main", "make_frames", "make_points"]
 
@@ -99,10 +102,12 @@ def make_points(gray: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     return np.ascontiguousarray(pts[:n], np.float32)
 
 
-def _clear_deep_cache(model: str) -> None:
+def _clear_deep_cache(model: str, method: Optional[str] = None) -> None:
+    """Empty the feature cache ``method`` (or the API, for ``model``) tracks with."""
     from cvdeeppt.api import get_tracker
 
-    get_tracker(model).clear_cache()
+    tracker = _methods._ABLATION_TRACKERS.get(method)  # deep and deep_fast run through their own with --option
+    (tracker or get_tracker(model)).clear_cache()
 
 
 def _time_sequence(methods: Dict[str, Callable], frames, pts, bar, cold: bool) -> Dict[str, float]:
@@ -115,7 +120,7 @@ def _time_sequence(methods: Dict[str, Callable], frames, pts, bar, cold: bool) -
     for i in range(1, len(frames)):
         for name, fn in methods.items():
             if cold and name in DEEP_MODELS:
-                _clear_deep_cache(DEEP_MODELS[name])
+                _clear_deep_cache(DEEP_MODELS[name], name)
             _, _, dt = fn(frames[i - 1], frames[i], pts)
             if cold or i > 1:
                 times[name].append(dt)
@@ -130,8 +135,9 @@ def _dtypes(tracker) -> str:
     return name if store == name else f"{name}, maps {store}"
 
 
-def _profile(frames, pts, runs) -> Dict[str, Dict[str, float]]:
-    """Seconds of Deep-PT's stages on the first pair (cold), per ``(model, precision)`` of ``runs``."""
+def _profile(frames, pts, runs, options=None) -> Dict[str, Dict[str, float]]:
+    """Seconds of Deep-PT's stages on the first pair (cold), per ``(model, precision)`` of ``runs``
+    (``options``: further ``DeepTracker`` options; the run's precision wins)."""
     from cvdeeppt import DeepTracker
 
     out = {}
@@ -139,7 +145,7 @@ def _profile(frames, pts, runs) -> Dict[str, Dict[str, float]]:
     p = pts.reshape(-1, 2)
     kw = dict(max_level=LK_PARAMS["maxLevel"], win_size=LK_PARAMS["winSize"], criteria=LK_PARAMS["criteria"])
     for model, prec in runs:
-        tr = DeepTracker(model, precision=prec)
+        tr = DeepTracker(model, **{**(options or {}), "precision": prec})
         tr.track(a, b, p[:16], **kw)  # one-off set-up
         tr.clear_cache()
         row = {"dtype": _dtypes(tr)}
@@ -168,8 +174,9 @@ def _timed(fn: Callable, spent: Dict[str, float], section: str) -> Callable:
     return run
 
 
-def _sections(frames, pts, models) -> Dict[str, Dict[str, float]]:
-    """Seconds per video-mode call by :data:`SECTIONS` (and the rest), per packaged model.
+def _sections(frames, pts, models, options=None) -> Dict[str, Dict[str, float]]:
+    """Seconds per video-mode call by :data:`SECTIONS` (and the rest), per packaged model
+    (``options``: ``DeepTracker`` options).
 
     The tracker's own methods are wrapped with timers on one instance; the first call (which fills
     the cache) is not counted.
@@ -180,7 +187,7 @@ def _sections(frames, pts, models) -> Dict[str, Dict[str, float]]:
     p = pts.reshape(-1, 2)
     out = {}
     for model in models:
-        tr = DeepTracker(model)
+        tr = DeepTracker(model, **(options or {}))
         spent = dict.fromkeys(SECTIONS, 0.0)
         for section, names in SECTIONS.items():
             for name in names:
@@ -232,11 +239,11 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale / 2**20
 
 
-def _memory_child(size, n: int, model: str, precision: str) -> None:
+def _memory_child(size, n: int, model: str, precision: str, options=None) -> None:
     """Run in a fresh process: peak RSS (MB) before and after one cold Deep-PT call; prints JSON."""
     from cvdeeppt import DeepTracker
 
-    tracker = DeepTracker(model, precision=precision)
+    tracker = DeepTracker(model, **{**(options or {}), "precision": precision})
     frames = make_frames(size, 2)
     pts = make_points(frames[0], n).reshape(-1, 2)
     tracker.track(frames[0][:64, :64], frames[1][:64, :64], pts[:4] % 60)  # one-off set-up
@@ -250,8 +257,9 @@ def _memory_child(size, n: int, model: str, precision: str) -> None:
                       "dtype": _dtypes(tracker)}))
 
 
-def _memory(size, n: int, model: str, precision: str) -> Dict[str, float]:
+def _memory(size, n: int, model: str, precision: str, option_args: Sequence[str] = ()) -> Dict[str, float]:
     cmd = [sys.executable, "-m", "compare.speed", "--memory-child", f"{size[0]}x{size[1]}", str(n), model, precision]
+    cmd += [a for text in option_args for a in ("--option", text)]
     r = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=900)
     if r.returncode != 0:
         raise RuntimeError(f"memory run failed ({r.returncode}): {r.stderr.strip()[-500:]}")
@@ -283,6 +291,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true",
                    help="two sizes and point counts, 1 repeat, no fp32 profile, no memory runs (a smoke test)")
     p.add_argument("--no-memory", action="store_true", help="skip the peak-memory runs")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a Deep-PT tracker option (cvdeeppt.DEFAULTS) for both models, as python -m compare's; may be "
+                        "given several times (e.g. fb_check=0, scales= for no scale search); the stage table's and "
+                        "the memory runs' precisions stay theirs")
     p.add_argument("--out", default="compare_results/speed", metavar="DIR", help="where speed.json/.md go")
     p.add_argument("--memory-child", nargs=4, metavar=("WxH", "N", "MODEL", "PRECISION"), help=argparse.SUPPRESS)
     return p
@@ -299,13 +311,38 @@ def _base_image(kitti: Optional[str]) -> Optional[np.ndarray]:
 
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    options = {}
+    for text in args.option:
+        try:
+            key, value = parse_deep_option(text)
+        except (ImportError, ValueError) as e:
+            print(f"--option {text}: {e}", file=sys.stderr)
+            return 2
+        options[key] = value
     if args.memory_child:
         w, h = (int(v) for v in args.memory_child[0].split("x"))
-        _memory_child((w, h), int(args.memory_child[1]), args.memory_child[2], args.memory_child[3])
+        _memory_child((w, h), int(args.memory_child[1]), args.memory_child[2], args.memory_child[3], options)
         return 0
     if args.repeats < 1:
         print("--repeats must be at least 1", file=sys.stderr)
         return 2
+    if options:
+        try:
+            set_deep_options(options)
+        except MethodUnavailable as e:
+            print(f"cannot time Deep-PT: {e}", file=sys.stderr)
+            return 1
+        except Exception as e:  # a value the tracker refuses: its message names the option
+            print(f"--option: {e}", file=sys.stderr)
+            return 2
+    try:
+        return _main(args, options)
+    finally:
+        if options:
+            set_deep_options(None)  # later callers of compare.methods get the defaults
+
+
+def _main(args, options) -> int:
     try:
         methods = {m: get_method(m) for m in METHODS}
     except MethodUnavailable as e:
@@ -321,7 +358,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                "torch_threads": torch.get_num_threads(), "cv2_threads": cv2.getNumThreads(),
                "torch": torch.__version__, "opencv": cv2.__version__, "python": platform.python_version()}
     n_calls = len(methods) * (2 * repeats + 1 + (len(sizes) + len(counts)) * (repeats + 1))
-    result: Dict[str, object] = {"machine": machine, "repeats": repeats,
+    recorded = {k: list(v) if isinstance(v, tuple) else v for k, v in options.items()}
+    result: Dict[str, object] = {"machine": machine, "repeats": repeats, "deep_options": recorded,
                                  "lk_params": {k: list(v) if isinstance(v, tuple) else v
                                                for k, v in LK_PARAMS.items()}}
     with tqdm(total=n_calls, unit="call", leave=False, file=sys.stderr) as bar:
@@ -333,8 +371,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         result["headline"] = {"size": size, "points": n, **head}
         runs = [("deeppt", "auto"), ("deeppt_fast", "auto")] + ([] if args.quick else [("deeppt", "mixed"),
                                                                                       ("deeppt", "fp32")])
-        result["profile"] = _profile(frames, pts, runs)
-        result["sections"] = _sections(frames, pts, list(DEEP_MODELS.values()))
+        result["profile"] = _profile(frames, pts, runs, options)
+        result["sections"] = _sections(frames, pts, list(DEEP_MODELS.values()), options)
         # warm: each model's first detection pays oneDNN's set-up for the detector's shapes
         _detection(frames[:1])
         result["detection"] = _detection(frames[1:])
@@ -350,7 +388,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         result["by_size"] = by_size
     if not (args.quick or args.no_memory):
         result["memory"] = {"size": MEMORY_CASE[0], "points": MEMORY_CASE[1],
-                            "runs": {f"{m} {p}": _memory(*MEMORY_CASE, m, p) for m, p in MEMORY_RUNS}}
+                            "runs": {f"{m} {p}": _memory(*MEMORY_CASE, m, p, args.option) for m, p in MEMORY_RUNS}}
     text = report(result, sizes, counts)
     print(text)
     out = Path(args.out)
@@ -373,6 +411,8 @@ def report(result: dict, sizes, counts) -> str:
     m = result["machine"]
     parts = [f"Machine: {m['cpu']}, {m['cores']} cores; torch {m['torch']} ({m['torch_threads']} threads), "
              f"OpenCV {m['opencv']} ({m['cv2_threads']} threads). Median of {result['repeats']} calls."]
+    if result.get("deep_options"):
+        parts.append("Deep-PT options: " + ", ".join(f"{k}={v}" for k, v in result["deep_options"].items()) + ".")
     h = result["headline"]
     rows = []
     for mode in ("video", "cold"):

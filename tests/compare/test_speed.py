@@ -45,3 +45,45 @@ def test_quick_run_prints_and_writes_every_table(tmp_path, capsys):
 def test_memory_child_reports_peak_rss():
     r = speed._memory((320, 240), 50, "deeppt_fast", "auto")
     assert r["peak_mb"] >= r["baseline_mb"] > 0 and r["seconds"] > 0
+
+
+def test_options_reach_every_deep_tracker(tmp_path, capsys, monkeypatch):
+    """``--option`` builds every Deep-PT tracker of the run with it (the headline's, whose caches the cold
+    calls clear, the stage table's and the section table's), is recorded, and is reset afterwards."""
+    import cvdeeppt
+    import compare.methods as methods_mod
+
+    built = []
+
+    class Spy(cvdeeppt.DeepTracker):
+        def __init__(self, *args, **kw):
+            super().__init__(*args, **kw)
+            built.append(self)
+
+    cleared, clear = [], speed._clear_deep_cache
+
+    def spy_clear(model, method=None):
+        cleared.append(method is None or method in methods_mod._ABLATION_TRACKERS)
+        clear(model, method)
+
+    monkeypatch.setattr(cvdeeppt, "DeepTracker", Spy)
+    monkeypatch.setattr(speed, "_clear_deep_cache", spy_clear)
+    assert speed.main(["--quick", "--option", "fb_check=0", "--option", "scales=", "--out", str(tmp_path)]) == 0
+    assert "Deep-PT options: fb_check=0.0, scales=[]." in capsys.readouterr().out
+    assert json.loads((tmp_path / "speed.json").read_text())["deep_options"] == {"fb_check": 0.0, "scales": []}
+    assert len(built) >= 6 and all(t.options["fb_check"] == 0 and t.options["scales"] == () for t in built)
+    assert cleared and all(cleared)  # the cold calls emptied the trackers the methods ran through
+    assert methods_mod._DEEP_OPTIONS == {}
+
+
+@pytest.mark.parametrize("text,says", [("nosuch=1", "unknown option 'nosuch'"), ("fb_check=-1", "fb_check")])
+def test_bad_option_names_the_argument(tmp_path, capsys, text, says):
+    assert speed.main(["--quick", "--option", text, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "--option" in err and says in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_memory_child_takes_the_options():
+    r = speed._memory((320, 240), 50, "deeppt_fast", "auto", ["fb_check=0"])
+    assert r["peak_mb"] >= r["baseline_mb"] > 0 and r["seconds"] > 0
