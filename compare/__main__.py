@@ -23,7 +23,7 @@ from tqdm import tqdm
 from .benchmark import evaluate, load_methods
 from .datasets import DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, write_default
 from .methods import (DEFAULT_METHODS, LK_PARAMS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable,
-                      parse_deep_option, set_deep_options, set_deep_weights)
+                      options_json, parse_deep_options, set_deep_options, set_deep_weights)
 from .report import markdown_tables, write_outputs
 
 __all__ = ["main", "build_parser", "DEFAULT_POINTS", "DEFAULT_POINTS_EMBEDDED"]
@@ -166,17 +166,11 @@ def _run(args, argv) -> int:
     if args.max_level is not None and not 0 <= args.max_level <= 16:
         _log.error("--max-level: expected 0 to 16, got %d", args.max_level)
         return 2
-    options = {}
-    for text in args.option:
-        try:
-            key, value = parse_deep_option(text)
-        except ImportError as e:
-            _log.error("--option %s: needs cvdeeppt, which does not import (%s)", text, e)
-            return 2
-        except ValueError as e:
-            _log.error("--option %s: %s", text, e)
-            return 2
-        options[key] = value
+    try:
+        options = parse_deep_options(args.option)
+    except ValueError as e:
+        _log.error("%s", e)
+        return 2
     points = args.points or (DEFAULT_POINTS if given else DEFAULT_POINTS_EMBEDDED)
     weights = None
     if options and not any(m.startswith("deep") for m in args.methods):
@@ -247,7 +241,7 @@ def _run_with(args, argv, t0, given, points, weights, options) -> int:
         "failed": failed,
         "deep_weights": weights,
         "deep_fast_weights": _packaged_weights(PACKAGED_MODELS["deep_fast"]) if "deep_fast" in methods else None,
-        "deep_options": {k: list(v) if isinstance(v, tuple) else v for k, v in options.items()},
+        "deep_options": options_json(options),
         "points": points, "seed": args.seed, "max_motion": args.max_motion, "kitti_gt": args.kitti_gt,
         "lk_params": {"winSize": list(LK_PARAMS["winSize"]), "maxLevel": LK_PARAMS["maxLevel"],
                       "criteria": list(LK_PARAMS["criteria"])},

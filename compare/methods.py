@@ -46,14 +46,14 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Callable, Dict, Optional, Tuple
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 
 __all__ = ["DEFAULT_METHODS", "LK_PARAMS", "METHOD_NAMES", "PACKAGED_MODELS", "MethodUnavailable", "get_method",
-           "parse_deep_option", "set_deep_options", "set_deep_weights", "to_gray", "track_klt", "track_klt_fb",
-           "track_dis", "track_deep", "track_deep_fast"]
+           "options_json", "parse_deep_option", "parse_deep_options", "set_deep_options", "set_deep_weights", "to_gray",
+           "track_klt", "track_klt_fb", "track_dis", "track_deep", "track_deep_fast"]
 
 #: KLT parameters. OpenCV's ``lk_track.py`` uses ``winSize=(15, 15), maxLevel=2``; the project's
 #: measured reference numbers (KLT 69.5 / 73.3 / 74.5 % at 1 / 2 / 3 px on the shared KITTI pair,
@@ -268,6 +268,29 @@ def parse_deep_option(text: str) -> tuple:
             except ValueError:
                 raise ValueError(f"expected {expected}, got {raw!r}") from None
     raise ValueError(f"option {key!r} cannot be set from the command line")
+
+
+def parse_deep_options(texts: Sequence[str]) -> Dict[str, object]:
+    """The ``--option`` texts of a command line -> ``{key: value}`` (a later one wins, as on a command line).
+
+    Raises ``ValueError`` whose message starts with ``--option TEXT:`` and says what is wrong, also
+    when cvdeeppt does not import (the options' kinds are read from ``cvdeeppt.DEFAULTS``).
+    """
+    options = {}
+    for text in texts:
+        try:
+            key, value = parse_deep_option(text)
+        except ImportError as e:
+            raise ValueError(f"--option {text}: needs cvdeeppt, which does not import ({e})") from None
+        except ValueError as e:
+            raise ValueError(f"--option {text}: {e}") from None
+        options[key] = value
+    return options
+
+
+def options_json(options: Dict[str, object]) -> Dict[str, object]:
+    """``options`` as JSON holds them (``scales``' tuple as a list), for ``run.json`` and ``speed.json``."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in options.items()}
 
 
 def _track_with(name: str, model, changes: Dict[str, object], prev: np.ndarray, next: np.ndarray,

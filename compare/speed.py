@@ -42,7 +42,8 @@ from tqdm import tqdm
 
 from .datasets.synthetic import render_kitti_pair
 from . import methods as _methods
-from .methods import LK_PARAMS, PACKAGED_MODELS, MethodUnavailable, get_method, parse_deep_option, set_deep_options
+from .methods import (LK_PARAMS, PACKAGED_MODELS, MethodUnavailable, get_method, options_json, parse_deep_options,
+                      set_deep_options)
 
 __all__ = ["main", "make_frames", "make_points"]
 
@@ -311,14 +312,11 @@ def _base_image(kitti: Optional[str]) -> Optional[np.ndarray]:
 
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
-    options = {}
-    for text in args.option:
-        try:
-            key, value = parse_deep_option(text)
-        except (ImportError, ValueError) as e:
-            print(f"--option {text}: {e}", file=sys.stderr)
-            return 2
-        options[key] = value
+    try:
+        options = parse_deep_options(args.option)
+    except ValueError as e:
+        print(e, file=sys.stderr)
+        return 2
     if args.memory_child:
         w, h = (int(v) for v in args.memory_child[0].split("x"))
         _memory_child((w, h), int(args.memory_child[1]), args.memory_child[2], args.memory_child[3], options)
@@ -358,10 +356,8 @@ def _main(args, options) -> int:
                "torch_threads": torch.get_num_threads(), "cv2_threads": cv2.getNumThreads(),
                "torch": torch.__version__, "opencv": cv2.__version__, "python": platform.python_version()}
     n_calls = len(methods) * (2 * repeats + 1 + (len(sizes) + len(counts)) * (repeats + 1))
-    recorded = {k: list(v) if isinstance(v, tuple) else v for k, v in options.items()}
-    result: Dict[str, object] = {"machine": machine, "repeats": repeats, "deep_options": recorded,
-                                 "lk_params": {k: list(v) if isinstance(v, tuple) else v
-                                               for k, v in LK_PARAMS.items()}}
+    result: Dict[str, object] = {"machine": machine, "repeats": repeats, "deep_options": options_json(options),
+                                 "lk_params": options_json(LK_PARAMS)}
     with tqdm(total=n_calls, unit="call", leave=False, file=sys.stderr) as bar:
         size, n = HEADLINE
         frames = make_frames(size, repeats + 2, base=base)

@@ -339,3 +339,22 @@ def test_options_without_a_deep_method_are_not_used(tmp_path, chairs_root, capsy
                  "--out", str(out), "--no-progress"]) == 0
     assert "no Deep-PT method among --methods" in capsys.readouterr().err
     assert json.loads((out / "run.json").read_text())["deep_options"] == {}
+
+
+@needs_deep  # (the options are read against cvdeeppt.DEFAULTS)
+def test_parse_deep_options_reads_a_command_line_and_its_json():
+    """The parser behind both commands' ``--option``: a later value wins, ``scales=`` is none, and
+    what run.json / speed.json record is JSON's kind (the tuple a list)."""
+    got = methods_mod.parse_deep_options(["fb_check=2", "scales=0.8, 1.25", "refine=off", "fb_check=0", "neighbours=4"])
+    assert got == {"fb_check": 0.0, "scales": (0.8, 1.25), "refine": False, "neighbours": 4}
+    assert methods_mod.options_json(got) == {"fb_check": 0.0, "scales": [0.8, 1.25], "refine": False, "neighbours": 4}
+    assert json.loads(json.dumps(methods_mod.options_json(got))) == methods_mod.options_json(got)
+    assert methods_mod.parse_deep_options(["scales="]) == {"scales": ()} and methods_mod.parse_deep_options([]) == {}
+    with pytest.raises(ValueError, match=r"^--option neighbours=2\.5: expected an integer"):
+        methods_mod.parse_deep_options(["fb_check=1", "neighbours=2.5"])
+
+
+def test_parse_deep_options_says_when_cvdeeppt_does_not_import(monkeypatch):
+    monkeypatch.setitem(sys.modules, "cvdeeppt", None)  # ``import cvdeeppt`` raises ImportError
+    with pytest.raises(ValueError, match=r"^--option fb_check=0: needs cvdeeppt, which does not import"):
+        methods_mod.parse_deep_options(["fb_check=0"])
