@@ -166,16 +166,18 @@ def _run(args, argv) -> int:
     if args.max_level is not None and not 0 <= args.max_level <= 16:
         _log.error("--max-level: expected 0 to 16, got %d", args.max_level)
         return 2
-    try:
-        options = parse_deep_options(args.option)
-    except ValueError as e:
-        _log.error("%s", e)
-        return 2
+    options = {}
+    if args.option and not any(m.startswith("deep") for m in args.methods):
+        # not read either: the options' kinds come from cvdeeppt, which a classical-only run does not need
+        _log.warning("--option: no Deep-PT method among --methods, so the options are not used")
+    else:
+        try:
+            options = parse_deep_options(args.option)
+        except ValueError as e:
+            _log.error("%s", e)
+            return 2
     points = args.points or (DEFAULT_POINTS if given else DEFAULT_POINTS_EMBEDDED)
     weights = None
-    if options and not any(m.startswith("deep") for m in args.methods):
-        _log.warning("--option: no Deep-PT method among --methods, so the options are not used")
-        options = {}
     if options:
         try:
             set_deep_options(options)

@@ -358,3 +358,13 @@ def test_parse_deep_options_says_when_cvdeeppt_does_not_import(monkeypatch):
     monkeypatch.setitem(sys.modules, "cvdeeppt", None)  # ``import cvdeeppt`` raises ImportError
     with pytest.raises(ValueError, match=r"^--option fb_check=0: needs cvdeeppt, which does not import"):
         methods_mod.parse_deep_options(["fb_check=0"])
+
+
+def test_options_of_a_classical_run_need_no_cvdeeppt(tmp_path, chairs_root, monkeypatch, capsys):
+    """A run without a Deep-PT method does not read --option (its kinds come from cvdeeppt): it warns and runs."""
+    monkeypatch.setitem(sys.modules, "cvdeeppt", None)  # ``import cvdeeppt`` raises ImportError
+    out = tmp_path / "o"
+    assert main(["--chairs", str(chairs_root), "--methods", "klt,dis", "--option", "refine=false", "--points", "20",
+                 "--out", str(out), "--no-progress"]) == 0
+    assert "no Deep-PT method among --methods" in capsys.readouterr().err
+    assert json.loads((out / "run.json").read_text())["deep_options"] == {}
