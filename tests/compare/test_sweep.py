@@ -1,0 +1,73 @@
+"""``python -m compare.sweep``: a benchmark run per option variant, and their difference."""
+import json
+
+import pytest
+
+import compare.methods as methods_mod
+from compare.sweep import main, read_variants, variant_folder
+from .test_cli import needs_deep
+
+
+def test_variants_from_text_and_their_folders():
+    assert read_variants("level_step=1\n\n# a comment\nfallback_spread=2  fallback_affine=4 # both\n") == [
+        ["level_step=1"], ["fallback_spread=2", "fallback_affine=4"]]
+    assert variant_folder(["fallback_spread=2", "fallback_affine=4"]) == "fallback_spread=2+fallback_affine=4"
+    assert variant_folder(["scales=0.8,1.25"]) == "scales=0.8,1.25" and variant_folder(["a=x/y"]) == "a=x_y"
+
+
+@needs_deep
+def test_a_sweep_runs_each_variant_once_and_resumes(tmp_path, chairs_root, capsys):
+    out = tmp_path / "sweep"
+    argv = ["--chairs", str(chairs_root), "--methods", "deep_fast,klt", "--points", "30", "--option", "fb_check=0",
+            "--vary", "refine=false", "--vary", "fb_check=2 neighbours=4", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert (out / "diff.md").read_text() in printed
+    folders = {"base", "refine=false", "fb_check=2+neighbours=4"}
+    assert folders <= {p.name for p in out.iterdir()}
+    runs = {name: json.loads((out / name / "run.json").read_text()) for name in folders}
+    assert runs["base"]["deep_options"] == {"fb_check": 0.0}
+    assert runs["refine=false"]["deep_options"] == {"fb_check": 0.0, "refine": False}
+    assert runs["fb_check=2+neighbours=4"]["deep_options"] == {"fb_check": 2.0, "neighbours": 4}  # the variant wins
+    diff = json.loads((out / "diff.json").read_text())
+    assert [r["label"] for r in diff["runs"]] == ["refine=false", "fb_check=2 neighbours=4"]
+    changes = diff["runs"][0]["changes"]
+    assert changes["klt"]["chairs"] == {"acc1": 0.0, "acc2": 0.0, "acc3": 0.0, "kept": 0.0}  # options leave KLT
+    base = json.loads((out / "base" / "results.json").read_text())["chairs"]["all"]["deep_fast"]
+    raw = json.loads((out / "refine=false" / "results.json").read_text())["chairs"]["all"]["deep_fast"]
+    assert changes["deep_fast"]["chairs"]["acc1"] == pytest.approx(100 * (raw["acc1"] - base["acc1"]))
+    assert raw["median_epe"] != base["median_epe"]  # the variant ran as asked
+    assert methods_mod._DEEP_OPTIONS == {}  # nothing outlives the runs
+
+    stamps = {name: (out / name / "results.json").stat().st_mtime_ns for name in folders}
+    assert main(argv[:-3] + ["--vary", "refine_levels=1", "--out", str(out), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("holds this run already; not run again") == 3
+    assert all((out / name / "results.json").stat().st_mtime_ns == t for name, t in stamps.items())
+    assert (out / "refine_levels=1" / "results.json").is_file()
+    assert len(json.loads((out / "diff.json").read_text())["runs"]) == 3
+
+    # another point count is another benchmark: the base runs again
+    assert main(["--chairs", str(chairs_root), "--methods", "deep_fast", "--points", "20", "--option", "fb_check=0",
+                 "--vary", "refine=false", "--out", str(out), "--no-progress"]) == 0
+    assert "not run again" not in capsys.readouterr().err
+    assert json.loads((out / "base" / "run.json").read_text())["points"] == 20
+
+
+@needs_deep
+@pytest.mark.parametrize("extra,says", [
+    ([], "no variant"), (["--vary", "nosuch=1"], "--vary nosuch=1: --option nosuch=1: unknown option"),
+    (["--vary", "refine=false", "--vary", "refine=false"], "given twice"),
+    (["--vary", "refine=false", "--methods", "klt,dis"], "no Deep-PT method"),
+    (["--vary-file", "/nonexistent/variants.txt"], "--vary-file /nonexistent/variants.txt: cannot be read")])
+def test_bad_sweeps_exit_2_and_say_why(tmp_path, chairs_root, capsys, extra, says):
+    out = tmp_path / "sweep"
+    assert main(["--chairs", str(chairs_root), "--out", str(out), "--no-progress", *extra]) == 2
+    assert says in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_bad_benchmark_argument_exits_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--vary", "refine=false", "--points", "many", "--out", str(tmp_path / "s")])
+    assert e.value.code == 2 and "--points" in capsys.readouterr().err
