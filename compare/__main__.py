@@ -245,8 +245,7 @@ def _run_with(args, argv, t0, given, points, weights, options) -> int:
         "deep_fast_weights": _packaged_weights(PACKAGED_MODELS["deep_fast"]) if "deep_fast" in methods else None,
         "deep_options": options_json(options),
         "points": points, "seed": args.seed, "max_motion": args.max_motion, "kitti_gt": args.kitti_gt,
-        "lk_params": {"winSize": list(LK_PARAMS["winSize"]), "maxLevel": LK_PARAMS["maxLevel"],
-                      "criteria": list(LK_PARAMS["criteria"])},
+        "lk_params": options_json(LK_PARAMS),
         "datasets": [{"name": d.name, "root": "(generated)" if not given else str(d.root), "items": len(d.items)}
                      for d in datasets],
         "seconds_total": round(time.perf_counter() - t0, 2),

@@ -34,7 +34,7 @@ from tqdm import tqdm
 from .__main__ import build_parser as compare_parser
 from .__main__ import main as compare_main
 from .diff import differences, load_run, markdown
-from .methods import parse_deep_options
+from .methods import options_json, parse_deep_options
 
 __all__ = ["main", "build_parser", "variant_folder", "read_variants"]
 
@@ -78,8 +78,7 @@ def _identity(argv: Sequence[str]) -> Optional[Dict[str, object]]:
             ns = compare_parser().parse_args(list(argv))
         key = vars(ns)
         key.pop("out"), key.pop("no_progress")
-        key["option"] = {k: list(v) if isinstance(v, tuple) else v for k, v in
-                         parse_deep_options(key["option"]).items()}
+        key["option"] = options_json(parse_deep_options(key["option"]))
         key["methods"] = sorted(set(key["methods"]))
         return key
     except (SystemExit, ValueError):
