@@ -11,9 +11,10 @@ once per variant with the variant's ``KEY=VALUE`` options added (a variant's val
 :mod:`compare.diff`'s table of every variant against the base and writes it to ``DIR/diff.md`` and
 ``DIR/diff.json``. Every run gets the same data, points and seed. A run whose folder already holds the
 results of the same benchmark (its ``run.json`` records a command that reads as the same arguments and
-options) is not run again, so an interrupted sweep picks up where it stopped. ``--vary-file`` reads one
-variant per line (``#`` starts a comment). A progress bar runs over the runs; each run's printed
-tables go to its folder's ``stdout.txt``.
+options, and the same weights files' sha256) is not run again, so an interrupted sweep picks up where it
+stopped; after a change of the code, give another ``--out``. ``--vary-file`` reads one variant per line
+(``#`` starts a comment). A progress bar runs over the runs; each run's printed tables go to its
+folder's ``stdout.txt``.
 
 Exit status: 0; 2 for a bad argument or option (the message names it) or a sweep without a Deep-PT
 method among ``--methods``; otherwise the status of the first run that failed.
@@ -85,19 +86,36 @@ def _identity(argv: Sequence[str]) -> Optional[Dict[str, object]]:
         return None
 
 
+def _weights_now(info: Dict[str, object], weights: Optional[str]) -> bool:
+    """The weights a recorded run used (``run.json``'s sha256s) are the ones the run would use now."""
+    import hashlib
+
+    from cvdeeppt.weights import WEIGHTS
+
+    want = {"deep_weights": hashlib.sha256(Path(weights).read_bytes()).hexdigest() if weights else WEIGHTS["deeppt"][1],
+            "deep_fast_weights": WEIGHTS["deeppt_fast"][1]}
+    return all(not isinstance(info.get(k), dict) or info[k].get("sha256") == v for k, v in want.items())
+
+
 def _done(folder: Path, argv: Sequence[str]) -> bool:
-    """``folder`` holds the results of the benchmark that ``argv`` runs."""
+    """``folder`` holds the results of the benchmark that ``argv`` runs (the same arguments and options,
+    the same weights files by their sha256)."""
     try:
-        recorded = json.loads((folder / "run.json").read_text())["command"]
+        info = json.loads((folder / "run.json").read_text())
         if not (folder / "results.json").is_file():
             return False
-        words = shlex.split(recorded)
+        words = shlex.split(info["command"])
     except (OSError, ValueError, KeyError, TypeError):
         return False
     if words[:3] != ["python", "-m", "compare"]:
         return False
     mine = _identity(argv)
-    return mine is not None and _identity(words[3:]) == mine
+    if mine is None or _identity(words[3:]) != mine:
+        return False
+    try:
+        return _weights_now(info, mine["weights"])
+    except (ImportError, OSError, KeyError):  # weights that cannot be read now: run it again, which says why
+        return False
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -47,6 +47,14 @@ def test_a_sweep_runs_each_variant_once_and_resumes(tmp_path, chairs_root, capsy
     assert (out / "refine_levels=1" / "results.json").is_file()
     assert len(json.loads((out / "diff.json").read_text())["runs"]) == 3
 
+    # weights that are not those the run recorded: run again
+    info = json.loads((out / "base" / "run.json").read_text())
+    info["deep_fast_weights"]["sha256"] = "0" * 64
+    (out / "base" / "run.json").write_text(json.dumps(info))
+    assert main(argv) == 0
+    assert capsys.readouterr().err.count("not run again") == 2
+    assert (out / "base" / "results.json").stat().st_mtime_ns != stamps["base"]
+
     # another point count is another benchmark: the base runs again
     assert main(["--chairs", str(chairs_root), "--methods", "deep_fast", "--points", "20", "--option", "fb_check=0",
                  "--vary", "refine=false", "--out", str(out), "--no-progress"]) == 0
