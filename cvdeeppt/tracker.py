@@ -75,7 +75,7 @@ DEFAULTS = {
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
                               # weights of this sigma, px), so a change of gain or bias does not bias it
     "refine_max_shift": 24.0,  # the refinement is kept only where it moves the point at most this far (px)
-    "refine_fb": 1.0,         # > 0: and only where Lucas-Kanade back from it returns within this (px)
+    "refine_fb": 0.75,        # > 0: and only where Lucas-Kanade back from it returns within this (px)
     "refine_iterations": 10,  # that step iterates at most this many times and stops at the latest once it moves
     "refine_epsilon": 0.03,   # less than this (px), whatever `criteria` asks (cv2's count and epsilon, as
                               # lk_track's 10 and 0.03: a polish of the deep estimate, tuned at them; cv2's

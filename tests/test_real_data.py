@@ -66,13 +66,14 @@ def _acc(results, name):
 
 @_xfail({
     ("deep", "sintel_final"):
-        "measured deep 75.9/87.3 % (bf16), 75.6/86.8 % (mixed) vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+        "measured deep 76.1/87.4 % (bf16, emulated on an AVX2 CPU), 75.7/86.8 % (mixed) vs KLT-FB 66.7/80.9 % "
+        "at 1/3 px, target KLT-FB + 10",
     ("deep_fast", "sintel_clean"):
-        "measured deep_fast 79.10/87.2 % (bf16 on an AVX512-BF16 CPU: 2373 of 3000 points at 1 px, on the bar; "
-        "79.07 on an AMX CPU), 78.67/85.5 % (mixed) vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10",
+        "measured deep_fast 79.43/87.4 % (bf16, emulated on an AVX2 CPU: over the bar), 78.80/85.6 % (mixed: "
+        "2364 of 3000 points at 1 px, the bar 2373) vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10 in both",
     ("deep_fast", "sintel_final"):
-        "measured deep_fast 75.9/87.1 % (bf16), 75.8/86.9 % (mixed) vs KLT-FB 66.7/80.9 % at 1/3 px, "
-        "target KLT-FB + 10",
+        "measured deep_fast 75.8/87.0 % (bf16, emulated on an AVX2 CPU), 75.7/86.8 % (mixed) vs KLT-FB "
+        "66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, method, name):
     a = _acc(results, name)
