@@ -3,7 +3,7 @@ from .api import InputError, calcOpticalFlowDeep, goodFeaturesToTrackDeep
 from .model import DeepPT
 from .pipeline import PointTracker, Tracks
 from .plugin import SparseDeepOpticalFlow, install, installed, uninstall
-from .tracker import DEFAULTS, DeepTracker
+from .tracker import DEFAULTS, MODEL_DEFAULTS, DeepTracker
 from .weights import WeightsError, load_pretrained
 
 __version__ = "0.1.0"
@@ -13,6 +13,7 @@ __all__ = [
     "DeepPT",
     "DeepTracker",
     "InputError",
+    "MODEL_DEFAULTS",
     "PointTracker",
     "SparseDeepOpticalFlow",
     "Tracks",

@@ -19,7 +19,7 @@ from . import _opencv
 from .model import RADIUS, RECEPTIVE_FIELD, WINDOW, DeepPT, normalize, subpixel_peak
 from .weights import load_pretrained
 
-__all__ = ["DEFAULTS", "DeepTracker", "TrackResult"]
+__all__ = ["DEFAULTS", "MODEL_DEFAULTS", "DeepTracker", "TrackResult"]
 
 HALF_RF = RECEPTIVE_FIELD // 2
 # feature vectors per detector-head batch on the CPU: its activations stay in cache (4096: 2 to 4 times
@@ -99,6 +99,15 @@ DEFAULTS = {
     "min_level_size": 24,     # a pyramid level is built only while both sides are at least this
 }
 
+
+# A packaged model's own values of options whose best value differs between the models (measured like
+# DEFAULTS on the benchmark's pairs, compare/TUNING.md); they replace DEFAULTS' for that model, and a
+# caller's options replace both. A model instance (not a packaged name) takes DEFAULTS.
+MODEL_DEFAULTS: dict[str, dict] = {
+    "deeppt": {},
+    # deeppt_fast's scores are lower than deeppt's: a wider region votes more surely for a scale change
+    "deeppt_fast": {"scale_votes": 64},
+}
 
 @dataclass
 class TrackResult:
@@ -334,7 +343,7 @@ class DeepTracker:
     device : None, "cpu", "cuda", "auto" or torch.device
         ``None`` is the CPU; ``"auto"`` takes CUDA when available.
     **options
-        Overrides of :data:`DEFAULTS`.
+        Overrides of :data:`DEFAULTS` (and of a packaged model's :data:`MODEL_DEFAULTS`).
     """
 
     def __init__(self, model="deeppt", device=None, **options) -> None:
@@ -342,7 +351,8 @@ class DeepTracker:
 
         _check_model_device(model, device)
         _check_options(options)
-        self.options = {**DEFAULTS, **options}
+        own = MODEL_DEFAULTS.get(model, {}) if isinstance(model, str) else {}
+        self.options = {**DEFAULTS, **own, **options}
         self.options["scales"] = tuple(float(f) for f in self.options["scales"])  # the caller's list stays theirs
         self.device = _resolve_device(device)
         net = load_pretrained(model) if isinstance(model, str) else model

@@ -6,7 +6,7 @@ import cvdeeppt
 
 
 def test_public_names():
-    expected = {"DEFAULTS", "DeepPT", "DeepTracker", "InputError", "WeightsError", "calcOpticalFlowDeep",
+    expected = {"DEFAULTS", "MODEL_DEFAULTS", "DeepPT", "DeepTracker", "InputError", "WeightsError", "calcOpticalFlowDeep",
                 "goodFeaturesToTrackDeep", "load_pretrained",
                 "PointTracker", "SparseDeepOpticalFlow", "Tracks", "install", "installed", "uninstall"}
     assert expected <= set(cvdeeppt.__all__)

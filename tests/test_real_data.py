@@ -68,9 +68,6 @@ def _acc(results, name):
     ("deep", "sintel_final"):
         "measured deep 76.1/87.4 % (bf16, emulated on an AVX2 CPU), 75.7/86.8 % (mixed) vs KLT-FB 66.7/80.9 % "
         "at 1/3 px, target KLT-FB + 10",
-    ("deep_fast", "sintel_clean"):
-        "measured deep_fast 79.43/87.4 % (bf16, emulated on an AVX2 CPU: over the bar), 78.80/85.6 % (mixed: "
-        "2364 of 3000 points at 1 px, the bar 2373) vs KLT-FB 69.1/74.9 % at 1/3 px, target KLT-FB + 10 in both",
     ("deep_fast", "sintel_final"):
         "measured deep_fast 75.8/87.0 % (bf16, emulated on an AVX2 CPU), 75.7/86.8 % (mixed) vs KLT-FB "
         "66.7/80.9 % at 1/3 px, target KLT-FB + 10",

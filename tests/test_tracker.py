@@ -8,7 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cvdeeppt import DEFAULTS, DeepTracker, InputError
+from cvdeeppt import DEFAULTS, MODEL_DEFAULTS, DeepTracker, InputError, load_pretrained
 from tests.conftest import textured_image
 
 
@@ -341,6 +341,21 @@ def test_a_region_votes_for_its_factor(model):
     assert right_on[on.found].mean() >= min(0.95, right_off[off.found].mean())
     np.testing.assert_array_equal(on.points[~zoomed], off.points[~zoomed])
     np.testing.assert_array_equal(on.found[~zoomed], off.found[~zoomed])
+
+
+def test_a_packaged_models_own_defaults_replace_defaults_and_the_callers_options_replace_both():
+    from cvdeeppt.tracker import _check_options
+    from cvdeeppt.weights import WEIGHTS
+
+    assert set(MODEL_DEFAULTS) == set(WEIGHTS)
+    for name, own in MODEL_DEFAULTS.items():
+        assert set(own) <= set(DEFAULTS) and all(own[k] != DEFAULTS[k] for k in own), name
+        _check_options(own)  # each a valid value of its option
+        options = DeepTracker(name).options
+        assert all(options[k] == own.get(k, v) for k, v in DEFAULTS.items() if k != "scales"), name
+    assert DeepTracker("deeppt_fast").options["scale_votes"] == MODEL_DEFAULTS["deeppt_fast"]["scale_votes"] != 32
+    assert DeepTracker("deeppt_fast", scale_votes=32).options["scale_votes"] == 32
+    assert DeepTracker(load_pretrained("deeppt_fast")).options["scale_votes"] == DEFAULTS["scale_votes"]
 
 
 def test_nearest_points_put_each_point_first_then_the_others_nearest_first():
