@@ -6,8 +6,8 @@ import cvdeeppt
 
 
 def test_public_names():
-    expected = {"DEFAULTS", "MODEL_DEFAULTS", "DeepPT", "DeepTracker", "InputError", "WeightsError", "calcOpticalFlowDeep",
-                "goodFeaturesToTrackDeep", "load_pretrained",
+    expected = {"DEFAULTS", "MODEL_DEFAULTS", "DeepPT", "DeepTracker", "InputError", "WeightsError",
+                "calcOpticalFlowDeep", "goodFeaturesToTrackDeep", "load_pretrained",
                 "PointTracker", "SparseDeepOpticalFlow", "Tracks", "install", "installed", "uninstall"}
     assert expected <= set(cvdeeppt.__all__)
     for name in cvdeeppt.__all__:
