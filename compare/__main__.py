@@ -256,6 +256,8 @@ def _run_with(args, argv, t0, given, points, weights, options) -> int:
             import cvdeeppt
             import torch
             run_info["versions"].update(cvdeeppt=getattr(cvdeeppt, "__version__", "?"), torch=torch.__version__)
+            # each packaged model's own option values (a --weights file's model takes cvdeeppt.DEFAULTS)
+            run_info["model_defaults"] = {k: options_json(v) for k, v in cvdeeppt.MODEL_DEFAULTS.items()}
         except Exception:  # versions are informative only
             pass
     files = write_outputs(results, run_info, args.out)

@@ -69,7 +69,7 @@ def _acc(results, name):
         "measured deep 76.1/87.4 % (bf16, emulated on an AVX2 CPU), 75.7/86.8 % (mixed) vs KLT-FB 66.7/80.9 % "
         "at 1/3 px, target KLT-FB + 10",
     ("deep_fast", "sintel_final"):
-        "measured deep_fast 75.8/87.0 % (bf16, emulated on an AVX2 CPU), 75.7/86.8 % (mixed) vs KLT-FB "
+        "measured deep_fast 75.7/87.0 % (bf16, emulated on an AVX2 CPU), 75.6/86.8 % (mixed) vs KLT-FB "
         "66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, method, name):

@@ -302,13 +302,17 @@ def test_bad_lk_params_name_the_argument(tmp_path, chairs_root, capsys, args):
 @needs_deep
 def test_options_reach_every_deep_method_and_run_json(tmp_path, chairs_root):
     """``--option refine=false`` makes deep what deep_raw is (deep_fast too changes), run.json records
-    it, and the run leaves the defaults to later callers."""
+    it and each packaged model's own values, and the run leaves the defaults to later callers."""
+    import cvdeeppt
+
     runs = {}
     for name, extra in (("plain", []), ("options", ["--option", "refine=false", "--option", "precision=mixed"])):
         out = tmp_path / name
         assert main(["--chairs", str(chairs_root), "--methods", "deep,deep_fast,deep_raw", "--points", "40",
                      "--out", str(out), "--no-progress"] + extra) == 0
-        runs[name] = (_results(out)["chairs"]["all"], json.loads((out / "run.json").read_text())["deep_options"])
+        info = json.loads((out / "run.json").read_text())
+        runs[name] = (_results(out)["chairs"]["all"], info["deep_options"])
+        assert info["model_defaults"] == cvdeeppt.MODEL_DEFAULTS  # (no tuple among their values)
     plain, options = runs["plain"][0], runs["options"][0]
     assert plain["deep"]["median_epe"] != plain["deep_raw"]["median_epe"]  # the refinement moves points here
     for k in ("median_epe", "acc1", "acc3", "kept"):
