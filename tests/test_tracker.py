@@ -352,7 +352,7 @@ def test_a_packaged_models_own_defaults_replace_defaults_and_the_callers_options
         assert set(own) <= set(DEFAULTS) and all(own[k] != DEFAULTS[k] for k in own), name
         _check_options(own)  # each a valid value of its option
         options = DeepTracker(name).options
-        assert all(options[k] == own.get(k, v) for k, v in DEFAULTS.items() if k != "scales"), name
+        assert all(options[k] == own.get(k, v) for k, v in DEFAULTS.items()), name
     assert DeepTracker("deeppt_fast").options["scale_votes"] == MODEL_DEFAULTS["deeppt_fast"]["scale_votes"] != 32
     assert DeepTracker("deeppt_fast", scale_votes=32).options["scale_votes"] == 32
     assert DeepTracker(load_pretrained("deeppt_fast")).options["scale_votes"] == DEFAULTS["scale_votes"]
