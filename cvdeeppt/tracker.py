@@ -83,7 +83,10 @@ DEFAULTS = {
     "refine_logit_drop": 6.0,  # and, where it moves the point over 1 px, only where the matcher's logit there
                                # is at most this under its logit at the deep estimate (1e9: no such check;
                                # not applied to the scale search's matches, refined on the resized frame)
-    "dense_pixels": 1 << 15,  # levels up to this many pixels are correlated densely with all points
+    "dense_pixels": 1 << 15,  # where windows are gathered (not match_tile's tiles), levels up to this many
+                              # pixels are correlated densely with all points
+    "tile_dense_pixels": 1 << 12,  # ... and where they are matched by tiles, levels up to this many (above
+                                   # it tiles are cheaper on the CPU)
     "precision": "auto",      # "fp32", "bf16", "mixed" (fp32 tower and matching, feature maps kept in fp16:
                               # half the memory), or "auto": bf16 where the device computes it natively,
                               # else mixed
@@ -170,7 +173,8 @@ def _check_gray(name: str, img) -> None:
 _PRECISIONS = ("auto", "fp32", "bf16", "mixed")  # values of the precision option
 _PRECISION_TEXT = "'auto', 'fp32', 'bf16' or 'mixed'"
 # int options for which 0 is allowed
-_ZERO_OK = ("dense_pixels", "neighbours", "scale_votes", "refine_levels", "fallback_levels", "match_tile")
+_ZERO_OK = ("dense_pixels", "tile_dense_pixels", "neighbours", "scale_votes", "refine_levels", "fallback_levels",
+            "match_tile")
 _MAXIMA = {"scale_votes": 256,  # int options with an upper bound (memory: a row of indices per point;
            "match_tile": 1024}  # a tile's product: its points times its region)
 # the fallback's affine fit: the ridge on its linear part (px^2; among 0.3 to 300 on the shared pairs, 1 to 3
@@ -455,16 +459,16 @@ class DeepTracker:
 
     # -- tracking --------------------------------------------------------------------------------
     @torch.inference_mode()
-    def _match(self, prev_map, next_map, query, centre, border: bool):
+    def _match(self, prev_map, next_map, query, centre, border: bool, dense: bool):
         """Logits ``(n, 37 * 37)`` (the compute dtype) of integer query pixels against windows around
         integer centres. ``border``: some window reaches off the map; its positions there hold the
         value at the nearest pixel on it (:meth:`_search` masks them). Without it, every window must
         lie on the map.
 
-        Windows are not materialised as ``(n, C, 37, 37)``: small maps are correlated densely with
-        every query (such a map comes in the compute dtype: :meth:`_search` converts it once), large ones
-        gathered row-major from the channels-last map and, where the maps are kept in another dtype,
-        converted after the gather.
+        Windows are not materialised as ``(n, C, 37, 37)``: with ``dense`` (small maps) the map is
+        correlated with every query (it comes in the compute dtype: :meth:`_search` converts it once),
+        otherwise windows are gathered row-major from the channels-last map and, where the maps are kept
+        in another dtype, converted after the gather.
         """
         h, w, c = next_map.shape
         q = torch.from_numpy(query).to(self.device)
@@ -472,7 +476,6 @@ class DeepTracker:
         vec = prev_map[q[:, 1], q[:, 0]].to(self.dtype)  # (n, C)
         offsets = torch.arange(-RADIUS, RADIUS + 1, device=self.device)
         flat = next_map.view(h * w, c)
-        dense = h * w <= self.options["dense_pixels"]
         if border:  # row-major pixel index of every window position, clamped to the map
             xs, ys = ctr[:, 0, None] + offsets, ctr[:, 1, None] + offsets  # (n, 37)
             idx = ((ys.clamp(0, h - 1) * w)[:, :, None] + xs.clamp(0, w - 1)[:, None, :]).flatten(1)
@@ -546,15 +549,16 @@ class DeepTracker:
         c[:, 0] = np.clip(c[:, 0], -RADIUS, lw - 1 + RADIUS)
         c[:, 1] = np.clip(c[:, 1], -RADIUS, lh - 1 + RADIUS)
         chunk = self.options["chunk"]
-        if lh * lw <= self.options["dense_pixels"]:  # correlated densely: converted once, not per chunk
+        by_tiles = self.options["match_tile"] > 0 and self.device.type == "cpu" and self.dtype == torch.float32
+        dense = lh * lw <= self.options["tile_dense_pixels" if by_tiles else "dense_pixels"]
+        if dense:  # correlated densely: converted once, not per chunk
             next_map = next_map.to(self.dtype)
         qi, ci = q.astype(np.int64), c.astype(np.int64)
         n = len(q)
         logits = torch.empty((n, WINDOW, WINDOW), dtype=torch.float32, device=self.device)
         cx, cy = ci[:, 0], ci[:, 1]
         off_map = (cx < RADIUS) | (cx >= lw - RADIUS) | (cy < RADIUS) | (cy >= lh - RADIUS)
-        if (self.options["match_tile"] > 0 and self.device.type == "cpu" and self.dtype == torch.float32
-                and lh * lw > self.options["dense_pixels"]):  # by tiles; windows reaching off the map masked after
+        if by_tiles and not dense:  # by tiles; windows reaching off the map masked after
             self._match_tiles(prev_map, next_map, qi, ci, logits.view(n, WINDOW * WINDOW))
             rows = np.flatnonzero(off_map)
             if len(rows):
@@ -570,7 +574,7 @@ class DeepTracker:
                     # padded (repeating the last point) to a multiple of 16, at most ``chunk``: few distinct
                     # shapes, so oneDNN reuses its compiled kernels instead of building new ones for every size
                     take = rows[np.minimum(np.arange(min(chunk, -(-m // 16) * 16)), m - 1)]
-                    raw = self._match(prev_map, next_map, qi[take], ci[take], masked)[:m].view(m, WINDOW, WINDOW)
+                    raw = self._match(prev_map, next_map, qi[take], ci[take], masked, dense)[:m].view(m, WINDOW, WINDOW)
                     if masked:
                         raw = self._off_map_masked(raw.float(), cx[rows], cy[rows], lh, lw)
                     if m == rows[-1] - rows[0] + 1:  # consecutive rows: copied (to float32) in place

@@ -109,7 +109,8 @@ def test_heads_shapes():
 def test_tracker_matching_equals_training_correlation(dense_pixels, match_tile, precision):
     """Inference scores (channels-last map, gathered, by tiles or dense; fp32 maps, or fp16 maps matched in
     fp32) are the training path's numbers on the same maps."""
-    tracker = DeepTracker(_model(), precision=precision, dense_pixels=dense_pixels, match_tile=match_tile)
+    tracker = DeepTracker(_model(), precision=precision, dense_pixels=dense_pixels, tile_dense_pixels=dense_pixels,
+                          match_tile=match_tile)
     g = torch.Generator().manual_seed(1)
     prev_map, next_map = torch.randn(30, 40, 8, generator=g), torch.randn(30, 40, 8, generator=g)
     if precision == "mixed":  # the maps as the tracker keeps them; the reference on their values
@@ -132,7 +133,8 @@ def test_tracker_matching_equals_training_correlation(dense_pixels, match_tile, 
 def test_search_chunks_mixing_interior_and_border_windows(dense_pixels, match_tile):
     """Chunks of two: all windows on the map, one reaching off it, a last chunk of one (or tiles of
     one to all five points)."""
-    tracker = DeepTracker(_model(), precision="fp32", dense_pixels=dense_pixels, chunk=2, match_tile=match_tile)
+    tracker = DeepTracker(_model(), precision="fp32", dense_pixels=dense_pixels, tile_dense_pixels=dense_pixels,
+                          chunk=2, match_tile=match_tile)
     g = torch.Generator().manual_seed(2)
     prev_map, next_map = torch.randn(70, 80, 8, generator=g), torch.randn(70, 80, 8, generator=g)
     query = np.array([[5, 7], [60, 50], [30, 30], [79, 69], [40, 20]])
@@ -165,7 +167,42 @@ def test_inference_tower_equals_the_module(precision):
 @pytest.mark.parametrize("dense_pixels, match_tile", [(0, 0), (0, 64), (1 << 20, 64)],
                          ids=["gathered", "tiles", "dense"])
 def test_search_without_points(dense_pixels, match_tile):
-    tracker = DeepTracker(_model(), precision="fp32", dense_pixels=dense_pixels, match_tile=match_tile)
+    tracker = DeepTracker(_model(), precision="fp32", dense_pixels=dense_pixels, tile_dense_pixels=dense_pixels,
+                          match_tile=match_tile)
     fmap = torch.randn(30, 40, 8, generator=torch.Generator().manual_seed(3))
     pos, logits, peak, at = tracker._search(fmap, fmap, np.zeros((0, 2)), np.zeros((0, 2)))
     assert pos.shape == (0, 2) and logits.shape == (0, 37, 37) and peak.shape == at.shape == (0,)
+
+
+@pytest.mark.parametrize("precision, options, shape, path", [
+    ("fp32", {}, (50, 80), "dense"),  # 4000 px: up to tile_dense_pixels (4096) dense where tiles apply
+    ("fp32", {}, (60, 80), "tiles"),  # 4800 px: by tiles, although under dense_pixels
+    ("mixed", {}, (60, 80), "tiles"),
+    ("fp32", {"dense_pixels": 0}, (50, 80), "dense"),  # dense_pixels bounds the gathering paths only
+    ("fp32", {"tile_dense_pixels": 1 << 20}, (60, 80), "dense"),
+    ("fp32", {"match_tile": 0}, (60, 80), "dense"),  # gathered: dense_pixels (32768) holds
+    ("fp32", {"match_tile": 0, "dense_pixels": 4000}, (60, 80), "gathered"),
+    ("bf16", {}, (60, 80), "dense"),  # bf16 gathers: dense_pixels holds
+])
+def test_dense_bound_follows_the_matching_path(precision, options, shape, path):
+    """``tile_dense_pixels`` bounds the dense levels where the windows are matched by tiles (fp32 on the
+    CPU), ``dense_pixels`` where they are gathered; each path gives the training correlation's logits."""
+    tracker = DeepTracker(_model(), precision=precision, **options)
+    calls = []
+    for name in ("_match", "_match_tiles"):
+        method = getattr(tracker, name)
+        setattr(tracker, name, lambda *a, _m=method, _n=name: (calls.append((_n, a[-1])), _m(*a))[1])
+    g = torch.Generator().manual_seed(4)
+    prev_map, next_map = (torch.randn(*shape, 8, generator=g).to(tracker.store_dtype) for _ in range(2))
+    query = np.array([[5, 7], [40, 30], [70, 45]])
+    centre = np.array([[30, 20], [50, 25], [60, 30]])  # windows on the map
+    _, logits, _, _ = tracker._search(prev_map, next_map, query, centre.astype(np.float64))
+    names = {n for n, _ in calls}
+    if path == "tiles":
+        assert names == {"_match_tiles"}
+    else:
+        assert names == {"_match"} and all(dense == (path == "dense") for _, dense in calls)
+    win, _ = gather_windows(next_map.float().permute(2, 0, 1)[None], torch.zeros(3, dtype=torch.long),
+                            torch.from_numpy(centre))
+    ref = correlate(prev_map.float()[torch.from_numpy(query[:, 1]), torch.from_numpy(query[:, 0])], win)
+    assert torch.allclose(logits, ref, atol=0.05 if precision == "bf16" else 1e-4)

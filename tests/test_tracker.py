@@ -66,7 +66,7 @@ def test_tiled_matching_tracks_as_the_gathered_windows(pair, points, precision):
     pts = np.concatenate([points, edge])
     gathered = _track(DeepTracker(precision=precision, match_tile=0, dense_pixels=0), pair, pts)
     for tile in (16, 64):
-        tracker, calls = DeepTracker(precision=precision, match_tile=tile, dense_pixels=0), []
+        tracker, calls = DeepTracker(precision=precision, match_tile=tile, tile_dense_pixels=0), []
         by_tiles = tracker._match_tiles
         tracker._match_tiles = lambda *a: (calls.append(len(a[2])), by_tiles(*a))
         tiled = _track(tracker, pair, pts)
@@ -656,6 +656,7 @@ def test_cuda_matches_cpu(pair, points, precision):
     ({"refine_levels": 1.0}, "option refine_levels: expected an int >= 0"),
     ({"match_tile": -1}, "option match_tile: expected an int >= 0 and <= 1024"),
     ({"match_tile": 2048}, "option match_tile: expected an int >= 0 and <= 1024"),
+    ({"tile_dense_pixels": -1}, "option tile_dense_pixels: expected an int >= 0"),
 ])
 def test_constructor_checks(kwargs, match):
     with pytest.raises(InputError, match=match):
