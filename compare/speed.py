@@ -21,7 +21,9 @@ frames, so a busy moment slows them all; the ratios are what to read. Both packa
 Frames are rendered (``compare.datasets.synthetic``: a KITTI-like street scene, zoomed a little
 more each frame); ``--kitti ROOT`` takes the first KITTI pair's left image instead. ``--option
 KEY=VALUE`` (as ``python -m compare``'s) builds every Deep-PT tracker of the run with that option
-(the stage table's and the memory runs' precisions stay theirs).
+(the stage table's and the memory runs' precisions stay theirs). ``--win-size`` and ``--max-level``
+(as ``python -m compare``'s) set KLT-FB's and Deep-PT's ``winSize`` and ``maxLevel`` (default 21 and 3;
+lk_track's are 15 and 2).
 """
 from __future__ import annotations
 
@@ -258,9 +260,10 @@ def _memory_child(size, n: int, model: str, precision: str, options=None) -> Non
                       "dtype": _dtypes(tracker)}))
 
 
-def _memory(size, n: int, model: str, precision: str, option_args: Sequence[str] = ()) -> Dict[str, float]:
+def _memory(size, n: int, model: str, precision: str, option_args: Sequence[str] = (),
+            lk_args: Sequence[str] = ()) -> Dict[str, float]:
     cmd = [sys.executable, "-m", "compare.speed", "--memory-child", f"{size[0]}x{size[1]}", str(n), model, precision]
-    cmd += [a for text in option_args for a in ("--option", text)]
+    cmd += [a for text in option_args for a in ("--option", text)] + list(lk_args)
     r = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=900)
     if r.returncode != 0:
         raise RuntimeError(f"memory run failed ({r.returncode}): {r.stderr.strip()[-500:]}")
@@ -296,9 +299,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a Deep-PT tracker option (cvdeeppt.DEFAULTS) for both models, as python -m compare's; may be "
                         "given several times (e.g. fb_check=0, scales= for no scale search); the stage table's and "
                         "the memory runs' precisions stay theirs")
+    p.add_argument("--win-size", type=int, default=None, metavar="PX",
+                   help="Lucas-Kanade window side, 3 to 1024, for every method that takes it, as python -m "
+                        f"compare's (default {LK_PARAMS['winSize'][0]}; lk_track uses 15)")
+    p.add_argument("--max-level", type=int, default=None, metavar="L",
+                   help="pyramid levels, 0 to 16, for every method that takes it, as python -m compare's "
+                        f"(default {LK_PARAMS['maxLevel']}; lk_track uses 2)")
     p.add_argument("--out", default="compare_results/speed", metavar="DIR", help="where speed.json/.md go")
     p.add_argument("--memory-child", nargs=4, metavar=("WxH", "N", "MODEL", "PRECISION"), help=argparse.SUPPRESS)
     return p
+
+
+def _lk_args(args) -> List[str]:
+    """The ``--win-size`` / ``--max-level`` arguments given, for a memory child."""
+    return ([] if args.win_size is None else ["--win-size", str(args.win_size)]) + (
+        [] if args.max_level is None else ["--max-level", str(args.max_level)])
 
 
 def _base_image(kitti: Optional[str]) -> Optional[np.ndarray]:
@@ -317,6 +332,24 @@ def main(argv: Optional[List[str]] = None) -> int:
     except ValueError as e:
         print(e, file=sys.stderr)
         return 2
+    if args.win_size is not None and not 3 <= args.win_size <= 1024:
+        print(f"--win-size: expected a side of 3 to 1024 px, got {args.win_size}", file=sys.stderr)
+        return 2
+    if args.max_level is not None and not 0 <= args.max_level <= 16:
+        print(f"--max-level: expected 0 to 16, got {args.max_level}", file=sys.stderr)
+        return 2
+    saved = dict(LK_PARAMS)
+    if args.win_size is not None:
+        LK_PARAMS["winSize"] = (args.win_size, args.win_size)
+    if args.max_level is not None:
+        LK_PARAMS["maxLevel"] = args.max_level
+    try:
+        return _main_with_lk(args, options)
+    finally:
+        LK_PARAMS.update(saved)  # later callers of compare.methods get the defaults again
+
+
+def _main_with_lk(args, options) -> int:
     if args.memory_child:
         w, h = (int(v) for v in args.memory_child[0].split("x"))
         _memory_child((w, h), int(args.memory_child[1]), args.memory_child[2], args.memory_child[3], options)
@@ -384,7 +417,8 @@ def _main(args, options) -> int:
         result["by_size"] = by_size
     if not (args.quick or args.no_memory):
         result["memory"] = {"size": MEMORY_CASE[0], "points": MEMORY_CASE[1],
-                            "runs": {f"{m} {p}": _memory(*MEMORY_CASE, m, p, args.option) for m, p in MEMORY_RUNS}}
+                            "runs": {f"{m} {p}": _memory(*MEMORY_CASE, m, p, args.option, _lk_args(args))
+                                     for m, p in MEMORY_RUNS}}
     text = report(result, sizes, counts)
     print(text)
     out = Path(args.out)
@@ -407,6 +441,9 @@ def report(result: dict, sizes, counts) -> str:
     m = result["machine"]
     parts = [f"Machine: {m['cpu']}, {m['cores']} cores; torch {m['torch']} ({m['torch_threads']} threads), "
              f"OpenCV {m['opencv']} ({m['cv2_threads']} threads). Median of {result['repeats']} calls."]
+    lk = result.get("lk_params")
+    if lk:
+        parts.append(f"KLT-FB's and Deep-PT's winSize {tuple(lk['winSize'])}, maxLevel {lk['maxLevel']}.")
     if result.get("deep_options"):
         parts.append("Deep-PT options: " + ", ".join(f"{k}={v}" for k, v in result["deep_options"].items()) + ".")
     h = result["headline"]

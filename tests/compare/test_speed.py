@@ -1,4 +1,5 @@
 """``python -m compare.speed``: its inputs, its growth fit, a quick run end to end, the memory child."""
+import inspect
 import json
 
 import numpy as np
@@ -86,4 +87,45 @@ def test_bad_option_names_the_argument(tmp_path, capsys, text, says):
 
 def test_memory_child_takes_the_options():
     r = speed._memory((320, 240), 50, "deeppt_fast", "auto", ["fb_check=0"])
+    assert r["peak_mb"] >= r["baseline_mb"] > 0 and r["seconds"] > 0
+
+
+def test_lucas_kanade_parameters_reach_every_method_and_are_reset(tmp_path, capsys, monkeypatch):
+    """``--win-size`` / ``--max-level`` reach KLT-FB's and every Deep-PT call of the run (and the memory
+    child's arguments), are printed and recorded, and LK_PARAMS is restored afterwards."""
+    import cvdeeppt
+    import compare.methods as methods_mod
+
+    before = dict(methods_mod.LK_PARAMS)
+    seen, track = [], cvdeeppt.DeepTracker.track
+    signature = inspect.signature(track)
+
+    def spy(self, *args, **kw):
+        bound = signature.bind(self, *args, **kw)
+        bound.apply_defaults()
+        seen.append((bound.arguments["max_level"], tuple(bound.arguments["win_size"])))
+        return track(self, *args, **kw)
+
+    monkeypatch.setattr(cvdeeppt.DeepTracker, "track", spy)
+    assert speed.main(["--quick", "--win-size", "15", "--max-level", "2", "--out", str(tmp_path)]) == 0
+    assert "KLT-FB's and Deep-PT's winSize (15, 15), maxLevel 2." in capsys.readouterr().out
+    lk = json.loads((tmp_path / "speed.json").read_text())["lk_params"]
+    assert lk["winSize"] == [15, 15] and lk["maxLevel"] == 2
+    assert seen and set(seen) == {(2, (15, 15))}
+    assert methods_mod.LK_PARAMS == before
+    args = speed.build_parser().parse_args(["--win-size", "15", "--max-level", "2"])
+    assert speed._lk_args(args) == ["--win-size", "15", "--max-level", "2"]
+    assert speed._lk_args(speed.build_parser().parse_args([])) == []
+
+
+@pytest.mark.parametrize("argv,says", [(["--win-size", "2"], "--win-size: expected a side of 3 to 1024 px, got 2"),
+                                       (["--max-level", "17"], "--max-level: expected 0 to 16, got 17")])
+def test_bad_lucas_kanade_parameter_names_the_argument(tmp_path, capsys, argv, says):
+    assert speed.main(["--quick", *argv, "--out", str(tmp_path / "o")]) == 2
+    assert says in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_memory_child_takes_the_lucas_kanade_parameters():
+    r = speed._memory((320, 240), 50, "deeppt_fast", "auto", (), ["--win-size", "15", "--max-level", "2"])
     assert r["peak_mb"] >= r["baseline_mb"] > 0 and r["seconds"] > 0
