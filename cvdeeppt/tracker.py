@@ -98,6 +98,10 @@ DEFAULTS = {
                               # together, one matrix product with the map region they cover, not gathered one
                               # by one (0: always gathered; bf16 and CUDA always gather)
     "tile_pixels": 1 << 19,   # the tower runs over strips of about this many output pixels (bounds memory)
+    "lazy_tile": 32,          # > 0: a level's feature map is computed by tiles of this many px, only those the
+                              # searches reach (few points on a large image: the same vectors, less tower),
+                              # the others when something asks for them (0: always the whole map)
+    "lazy_share": 0.9,        # ... and whole once the tiles asked for (computed or not) reach this share of it
     "cache_size": 2,          # images whose feature pyramids are kept (keyed by content hash)
     "min_level_size": 24,     # a pyramid level is built only while both sides are at least this
 }
@@ -154,6 +158,15 @@ def _rows(scale, rows):
     return scale if _unscaled(scale) else scale[rows]
 
 
+def _boxes(centre: np.ndarray, radius: int, h: int, w: int) -> np.ndarray:
+    """Inclusive boxes ``(n, 4)`` int ``(x0, y0, x1, y1)`` on an ``h x w`` map of the windows of ``radius``
+    around the integer pixels nearest ``centre`` ``(n, 2)``, as :meth:`DeepTracker._search` clips them."""
+    c = np.rint(centre)
+    cx, cy = np.clip(c[:, 0], -RADIUS, w - 1 + RADIUS), np.clip(c[:, 1], -RADIUS, h - 1 + RADIUS)
+    return np.stack([np.clip(cx - radius, 0, w - 1), np.clip(cy - radius, 0, h - 1),
+                     np.clip(cx + radius, 0, w - 1), np.clip(cy + radius, 0, h - 1)], 1).astype(np.int64)
+
+
 def _capped(criteria, iterations: int, epsilon: float) -> tuple:
     """cv2 termination ``criteria`` with at most ``iterations`` iterations and an epsilon of at least
     ``epsilon`` (a count or epsilon the type leaves out is cv2's default for it, 30 and 0.01)."""
@@ -174,9 +187,11 @@ _PRECISIONS = ("auto", "fp32", "bf16", "mixed")  # values of the precision optio
 _PRECISION_TEXT = "'auto', 'fp32', 'bf16' or 'mixed'"
 # int options for which 0 is allowed
 _ZERO_OK = ("dense_pixels", "tile_dense_pixels", "neighbours", "scale_votes", "refine_levels", "fallback_levels",
-            "match_tile")
-_MAXIMA = {"scale_votes": 256,  # int options with an upper bound (memory: a row of indices per point;
-           "match_tile": 1024}  # a tile's product: its points times its region)
+            "match_tile", "lazy_tile")
+_MAXIMA = {"scale_votes": 256,  # options with an upper bound (memory: a row of indices per point;
+           "match_tile": 1024,  # a tile's product: its points times its region;
+           "lazy_tile": 4096,   # a tile's tower input;
+           "lazy_share": 1.0}   # a share)
 # the fallback's affine fit: the ridge on its linear part (px^2; among 0.3 to 300 on the shared pairs, 1 to 3
 # equal and best) and the largest gradient of the motion it believes (px per px; a steeper fit comes from
 # nearly collinear neighbours, not from a surface; 0.5 cost 0.2 point on Sintel, 1 nothing)
@@ -217,7 +232,7 @@ def _check_options(options: dict) -> None:
                 and (0 if key in _ZERO_OK else 1) <= value <= _MAXIMA.get(key, value)
         else:
             ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)) \
-                and bool(np.isfinite(value)) and value >= 0
+                and bool(np.isfinite(value)) and 0 <= value <= _MAXIMA.get(key, value)
         if not ok:
             kind = {bool: "a bool", str: _PRECISION_TEXT, int: "an int >= 1"}.get(type(default), "a finite float >= 0")
             if key in _ZERO_OK:
@@ -302,6 +317,9 @@ class _Pyramid:
     def __init__(self, gray: np.ndarray) -> None:
         self.levels = [gray]
         self.features: dict[int, torch.Tensor] = {}
+        # levels whose map is computed by tiles: True where a tile is not computed yet (a level whose map is
+        # complete has no entry)
+        self.missing: dict[int, np.ndarray] = {}
         self.normalized: dict[float, np.ndarray] = {}
         self.resized: dict[float, _Pyramid] = {}  # by factor (see rescaled)
         self.factor = (1.0, 1.0)  # (x, y) size factor from the image this pyramid was resized from
@@ -404,14 +422,80 @@ class DeepTracker:
             self._scratch = threading.local()
 
     @torch.inference_mode()
-    def features(self, pyr: _Pyramid, level: int) -> torch.Tensor:
-        """Feature map ``(h, w, C)`` (channels last) of pyramid level ``level``, one vector per pixel."""
+    def features(self, pyr: _Pyramid, level: int, boxes: np.ndarray | None = None) -> torch.Tensor:
+        """Feature map ``(h, w, C)`` (channels last) of pyramid level ``level``, one vector per pixel.
+
+        ``boxes`` ``(n, 4)`` int ``(x0, y0, x1, y1)``, inclusive, on the map: the map need hold the tower's
+        output only there (elsewhere it may be zeros until a later call asks for it). With ``lazy_tile``,
+        such a level is computed by tiles, those the boxes touch, while they stay under ``lazy_share`` of
+        it (valid convolutions: each tile's vectors are those of the whole map). ``None``: all of it.
+        """
         with pyr.lock:
             fmap = pyr.features.get(level)
+            missing = pyr.missing.get(level)
+            if fmap is not None and missing is None:
+                return fmap
+            img = pyr.level(level)
+            t = self.options["lazy_tile"]
             if fmap is None:
-                fmap = self._dense(pyr.level(level))
-                pyr.features[level] = fmap
+                grid = (-(-img.shape[0] // t), -(-img.shape[1] // t)) if t > 0 else (1, 1)
+                if boxes is None or t <= 0 or grid[0] * grid[1] < 2:
+                    fmap = pyr.features[level] = self._dense(img)
+                    return fmap
+                fmap = torch.zeros(img.shape + (self.net.config["out_channels"],), device=self.device,
+                                   dtype=self.store_dtype)
+                missing = np.ones(grid, bool)
+            need = missing.copy()
+            if boxes is not None:
+                need &= self._touched(boxes, missing.shape, t)
+                if missing.sum() - need.sum() <= (1 - self.options["lazy_share"]) * missing.size:
+                    need = missing  # nearly all of it asked for: the rest too
+            if need.any():
+                self._fill(img, fmap, need, t)
+            missing = missing & ~need
+            pyr.features[level] = fmap
+            if missing.any():
+                pyr.missing[level] = missing
+            else:
+                pyr.missing.pop(level, None)
         return fmap
+
+    @staticmethod
+    def _touched(boxes: np.ndarray, grid: tuple[int, int], t: int) -> np.ndarray:
+        """Bool ``grid`` of the ``t``-px tiles that the inclusive boxes ``(n, 4)`` overlap."""
+        b = np.asarray(boxes, np.int64) // t
+        gh, gw = grid
+        x0, y0 = np.clip(b[:, 0], 0, gw - 1), np.clip(b[:, 1], 0, gh - 1)
+        x1, y1 = np.clip(b[:, 2], 0, gw - 1) + 1, np.clip(b[:, 3], 0, gh - 1) + 1
+        marks = np.zeros((gh + 1, gw + 1), np.int64)  # 2-d differences, summed up below
+        np.add.at(marks, (y0, x0), 1)
+        np.add.at(marks, (y0, x1), -1)
+        np.add.at(marks, (y1, x0), -1)
+        np.add.at(marks, (y1, x1), 1)
+        return marks.cumsum(0).cumsum(1)[:gh, :gw] > 0
+
+    def _fill(self, img: np.ndarray, fmap: torch.Tensor, need: np.ndarray, t: int) -> None:
+        """The tower over the ``t``-px tiles of ``img`` marked in ``need``, written into ``fmap``: each run
+        of marked tiles along a row of tiles in one crop of the reflect-padded image (equal crops
+        batched, at most about ``tile_pixels`` output pixels per tower call)."""
+        h, w = img.shape
+        padded = cv2.copyMakeBorder(img, HALF_RF, HALF_RF, HALF_RF, HALF_RF, cv2.BORDER_REFLECT_101)
+        crops: dict[tuple[int, int], list[tuple[int, int]]] = {}  # (rows, cols) -> top-left corners
+        for r in range(need.shape[0]):
+            row = np.concatenate([[False], need[r], [False]])
+            edges = np.flatnonzero(row[1:] != row[:-1])
+            for a, b in zip(edges[::2], edges[1::2]):
+                y, x = r * t, a * t
+                crops.setdefault((min(t, h - y), min(b * t, w) - x), []).append((y, x))
+        for (rh, rw), corners in crops.items():
+            step = max(1, self.options["tile_pixels"] // (rh * rw))
+            for a in range(0, len(corners), step):
+                part = corners[a:a + step]
+                batch = torch.from_numpy(np.stack([padded[y:y + rh + 2 * HALF_RF, x:x + rw + 2 * HALF_RF]
+                                                   for y, x in part])).to(self.device, torch.float32)
+                out = self.tower(normalize(batch)[:, None]).permute(0, 2, 3, 1)
+                for (y, x), o in zip(part, out):
+                    fmap[y:y + rh, x:x + rw] = o
 
     def _dense(self, img: np.ndarray) -> torch.Tensor:
         """The tower over a reflect-padded image, in strips of rows (valid convolutions: exact)."""
@@ -1046,13 +1130,12 @@ class DeepTracker:
                 pf[rows] = (p[rows] + offset + 0.5) * np.asarray(pyrs[f].factor) - 0.5
         for level in self._levels(top):
             s = 2.0 ** level
-            next_map = self.features(next_pyr, level)
+            lh, lw = next_pyr.level(level).shape
             if not resized:
-                prev_map = self.features(prev_pyr, level)
-                lh, lw, _ = prev_map.shape
                 pl = p / s
                 q = np.stack([np.clip(np.rint(pl[:, 0]), 0, lw - 1), np.clip(np.rint(pl[:, 1]), 0, lh - 1)], 1)
                 qm = shift = q  # the search centres: the query pixel moved by the point's flow
+                prev_map = self.features(prev_pyr, level, _boxes(q, 0, lh, lw))
             else:  # the query vectors only, from the resized images' patches (no feature map is kept)
                 pl, q, pairs = pf / s, np.empty_like(pf), []
                 for f, rows in groups.items():
@@ -1061,7 +1144,8 @@ class DeepTracker:
                                         np.clip(np.rint(pl[rows, 1]), 0, img.shape[0] - 1)], 1)
                     pairs += [img, q[rows]]
                 order = torch.from_numpy(np.concatenate(list(groups.values()))).to(self.device)
-                prev_map = torch.empty((len(p), 1, next_map.shape[2]), device=self.device, dtype=next_map.dtype)
+                prev_map = torch.empty((len(p), 1, self.net.config["out_channels"]), device=self.device,
+                                       dtype=self.store_dtype)
                 prev_map[order, 0] = self._patch_features(*pairs)  # all factors in one batch
                 qm = np.stack([np.zeros(len(q)), np.arange(len(q))], 1)
                 shift = q + p / s - pl
@@ -1070,6 +1154,8 @@ class DeepTracker:
             hyps = [flow] if level == top or not (keep_initial and self.options["keep_initial"]) else [flow, initial]
             if level == 0:
                 hyps += extras
+            windows = np.concatenate([_boxes(shift + hyp / s, RADIUS, lh, lw) for hyp in hyps])
+            next_map = self.features(next_pyr, level, windows)
             new, logits, peak, at = self._search(prev_map, next_map, qm, shift + hyps[0] / s)
             for hyp in hyps[1:]:
                 # only where this window differs from the first one's (same centre: same result)
@@ -1185,9 +1271,10 @@ class DeepTracker:
     def _vectors(self, pyr, pix: np.ndarray) -> torch.Tensor:
         """Level-0 feature vectors ``(n, C)`` at integer pixels ``pix`` (n, 2): from the cached map, or
         from their patches where it is not cached (pairs tracked on crops)."""
-        fmap = pyr.features.get(0)
-        if fmap is None:
+        if pyr.features.get(0) is None:
             return self._patch_features(pyr.levels[0], pix)
+        h, w = pyr.levels[0].shape
+        fmap = self.features(pyr, 0, _boxes(pix, 0, h, w))
         t = torch.from_numpy(pix.astype(np.int64)).to(self.device)
         return fmap[t[:, 1], t[:, 0]]
 

@@ -164,20 +164,27 @@ def test_klt_method_stays_opencv_under_the_plugin(short, monkeypatch):
 @pytest.mark.parametrize("fb_check", [False, True])
 def test_tower_runs_once_per_new_frame(monkeypatch, fb_check):
     """Tracking t->t+1 then t+1->t+2 reuses frame t+1's features; detection and the backward check
-    reuse them too: one tower pass per pyramid level per frame, never more (besides the batches of
-    19x19 query patches of the scale search, which make no map)."""
+    reuse them too: at most one tower pass per pyramid level per frame, in output pixels (a level may
+    come whole or in tiles, ``lazy_tile``, each computed once; besides the batches of 19x19 query
+    patches of the scale search, which make no map)."""
     seq = make_sequence(5, 96, 128, seed=11 + fb_check, highlights=0)  # frames no other test has cached
     deep = get_tracker()
-    calls = []
+    outputs = []
     tower = deep.tower
-    monkeypatch.setattr(deep, "tower", lambda x: calls.append(tuple(x.shape)) or tower(x))
+
+    def counted(x):
+        y = tower(x)
+        if tuple(x.shape[1:]) != (1, RECEPTIVE_FIELD, RECEPTIVE_FIELD):
+            outputs.append(y.shape[0] * y.shape[2] * y.shape[3])
+        return y
+
+    monkeypatch.setattr(deep, "tower", counted)
     tracker = PointTracker(max_points=60, min_points=60, fb_check=fb_check)
     for frame in seq.frames:
         tracker.update(frame)
-    levels = len(deep._levels(deep.max_level(seq.shape, 3)))  # the levels coarse-to-fine visits
-    calls = [c for c in calls if c[1:] != (1, RECEPTIVE_FIELD, RECEPTIVE_FIELD)]
-    assert len(calls) <= len(seq) * levels, calls
-    assert len(set(calls)) == levels  # every visited level's shape, each computed once per frame
+    top = deep.max_level(seq.shape, 3)
+    area = sum(((96 + 2**k - 1) // 2**k) * ((128 + 2**k - 1) // 2**k) for k in deep._levels(top))
+    assert outputs and sum(outputs) <= len(seq) * area, (sum(outputs), len(seq) * area)
 
 
 def test_doc_example_runs():

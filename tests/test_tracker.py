@@ -554,6 +554,47 @@ def test_feature_strips_equal_one_strip(pair):
         torch.testing.assert_close(a.float(), b.float(), atol=1e-2, rtol=1e-2)
 
 
+def test_lazy_maps_track_as_whole_maps_and_compute_only_the_tiles_searched(pair, points):
+    """``lazy_tile``: for few points a level's map is computed only on the tiles the searches reach (the
+    rest zeros), their vectors the whole map's (valid convolutions), so the results are those of whole
+    maps; asking for the whole map computes the rest; many points take the whole map at once."""
+    few = points[:12]
+    whole, lazy = DeepTracker(lazy_tile=0), DeepTracker()
+    ref, out = _track(whole, pair, few), _track(lazy, pair, few)
+    np.testing.assert_allclose(out.points, ref.points, atol=1e-4)
+    np.testing.assert_array_equal(out.found, ref.found)
+    np.testing.assert_allclose(out.score, ref.score, atol=1e-5)
+    assert not whole.pyramid(pair[1]).missing
+    t = DEFAULTS["lazy_tile"]
+    for img in pair:
+        pyr, full = lazy.pyramid(img), whole.features(whole.pyramid(img), 0).float()
+        missing = pyr.missing[0]
+        assert 0.3 < missing.mean() < 1.0  # level 0 by tiles (level 1, 120 x 450, whole: 12 windows reach most)
+        done = torch.from_numpy(np.repeat(np.repeat(~missing, t, 0), t, 1)[:240, :900])
+        partial = pyr.features[0].float()
+        torch.testing.assert_close(partial[done], full[done], atol=1e-4, rtol=1e-4)
+        assert (partial[~done] == 0).all()
+        torch.testing.assert_close(lazy.features(pyr, 0).float(), full, atol=1e-4, rtol=1e-4)
+        assert 0 not in pyr.missing
+    many = DeepTracker()
+    _track(many, pair, points)
+    assert not many.pyramid(pair[0]).missing and not many.pyramid(pair[1]).missing
+    # a share of 0: the whole map at the first search
+    eager = DeepTracker(lazy_share=0.0)
+    _track(eager, pair, few)
+    assert not eager.pyramid(pair[1]).missing
+
+
+def test_touched_tiles_are_those_the_boxes_overlap():
+    boxes = np.array([[0, 0, 0, 0], [31, 40, 32, 40], [95, 10, 200, 10], [-5, 70, -1, 90]])
+    want = np.zeros((3, 4), bool)
+    want[0, 0] = True
+    want[1, 0:2] = True
+    want[0, 2:4] = True  # clipped to the grid
+    want[2, 0] = True  # (off the left edge: the first column)
+    np.testing.assert_array_equal(DeepTracker._touched(boxes, (3, 4), 32), want)
+
+
 def test_a_track_call_hashes_each_image_once(pair, points, monkeypatch):
     import cvdeeppt.tracker as tracker_module
 
@@ -657,6 +698,10 @@ def test_cuda_matches_cpu(pair, points, precision):
     ({"match_tile": -1}, "option match_tile: expected an int >= 0 and <= 1024"),
     ({"match_tile": 2048}, "option match_tile: expected an int >= 0 and <= 1024"),
     ({"tile_dense_pixels": -1}, "option tile_dense_pixels: expected an int >= 0"),
+    ({"lazy_tile": -1}, "option lazy_tile: expected an int >= 0 and <= 4096"),
+    ({"lazy_tile": 8192}, "option lazy_tile: expected an int >= 0 and <= 4096"),
+    ({"lazy_share": 1.5}, "option lazy_share: expected a finite float >= 0 and <= 1.0"),
+    ({"lazy_share": -0.1}, "option lazy_share: expected a finite float >= 0 and <= 1.0"),
 ])
 def test_constructor_checks(kwargs, match):
     with pytest.raises(InputError, match=match):
