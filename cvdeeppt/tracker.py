@@ -101,7 +101,8 @@ DEFAULTS = {
     "lazy_tile": 32,          # > 0: a level's feature map is computed by tiles of this many px, only those the
                               # searches reach (few points on a large image: the same vectors, less tower),
                               # the others when something asks for them (0: always the whole map)
-    "lazy_share": 0.9,        # ... and whole once the tiles asked for (computed or not) reach this share of it
+    "lazy_share": 0.9,        # ... and all its missing tiles at once where those asked for would cost this share
+                              # of their tower (the tiles' margins included)
     "cache_size": 2,          # images whose feature pyramids are kept (keyed by content hash)
     "min_level_size": 24,     # a pyramid level is built only while both sides are at least this
 }
@@ -165,6 +166,26 @@ def _boxes(centre: np.ndarray, radius: int, h: int, w: int) -> np.ndarray:
     cx, cy = np.clip(c[:, 0], -RADIUS, w - 1 + RADIUS), np.clip(c[:, 1], -RADIUS, h - 1 + RADIUS)
     return np.stack([np.clip(cx - radius, 0, w - 1), np.clip(cy - radius, 0, h - 1),
                      np.clip(cx + radius, 0, w - 1), np.clip(cy + radius, 0, h - 1)], 1).astype(np.int64)
+
+
+def _runs(grid: np.ndarray, t: int, shape: tuple[int, int]) -> list[tuple[int, int, int, int]]:
+    """The runs of marked ``t``-px tiles along each row of the bool ``grid`` over an image of ``shape``:
+    ``(y, x, rows, cols)`` in pixels (the last row and column of tiles cut to the image)."""
+    h, w = shape
+    out = []
+    for r in np.flatnonzero(grid.any(1)):
+        row = np.concatenate([[False], grid[r], [False]])
+        edges = np.flatnonzero(row[1:] != row[:-1])
+        for a, b in zip(edges[::2], edges[1::2]):
+            y, x = int(r) * t, int(a) * t
+            out.append((y, x, min(t, h - y), min(int(b) * t, w) - x))
+    return out
+
+
+def _runs_cost(grid: np.ndarray, t: int, shape: tuple[int, int]) -> int:
+    """The tower's input pixels for the marked tiles of ``grid``, computed by :func:`_runs` (each run with
+    its margins)."""
+    return sum((rh + 2 * HALF_RF) * (rw + 2 * HALF_RF) for _, _, rh, rw in _runs(grid, t, shape))
 
 
 def _capped(criteria, iterations: int, epsilon: float) -> tuple:
@@ -427,8 +448,9 @@ class DeepTracker:
 
         ``boxes`` ``(n, 4)`` int ``(x0, y0, x1, y1)``, inclusive, on the map: the map need hold the tower's
         output only there (elsewhere it may be zeros until a later call asks for it). With ``lazy_tile``,
-        such a level is computed by tiles, those the boxes touch, while they stay under ``lazy_share`` of
-        it (valid convolutions: each tile's vectors are those of the whole map). ``None``: all of it.
+        such a level is computed by tiles, those the boxes touch, where they cost under ``lazy_share`` of
+        the tower's work for all tiles still missing (valid convolutions: each tile's vectors are those of
+        the whole map). ``None``: all of it.
         """
         with pyr.lock:
             fmap = pyr.features.get(level)
@@ -437,27 +459,30 @@ class DeepTracker:
                 return fmap
             img = pyr.level(level)
             t = self.options["lazy_tile"]
+            if fmap is None:  # nothing computed yet
+                missing = np.ones((-(-img.shape[0] // t), -(-img.shape[1] // t)) if t > 0 else (1, 1), bool)
+            need = missing
+            if boxes is not None and missing.size > 1:
+                need = missing & self._touched(boxes, missing.shape, t)
+                # tiles cost their margins, a whole map none: where the tiles asked for cost nearly as much
+                # as all those missing, all of them
+                rest = (img.shape[0] + 2 * HALF_RF) * (img.shape[1] + 2 * HALF_RF) if fmap is None else \
+                    _runs_cost(missing, t, img.shape)
+                if _runs_cost(need, t, img.shape) >= self.options["lazy_share"] * rest:
+                    need = missing
+            if fmap is None and need is missing:
+                fmap = pyr.features[level] = self._dense(img)
+                return fmap
+            if not need.any():
+                return fmap
             if fmap is None:
-                grid = (-(-img.shape[0] // t), -(-img.shape[1] // t)) if t > 0 else (1, 1)
-                if boxes is None or t <= 0 or grid[0] * grid[1] < 2:
-                    fmap = pyr.features[level] = self._dense(img)
-                    return fmap
-                fmap = torch.zeros(img.shape + (self.net.config["out_channels"],), device=self.device,
-                                   dtype=self.store_dtype)
-                missing = np.ones(grid, bool)
-            need = missing.copy()
-            if boxes is not None:
-                need &= self._touched(boxes, missing.shape, t)
-                if missing.sum() - need.sum() <= (1 - self.options["lazy_share"]) * missing.size:
-                    need = missing  # nearly all of it asked for: the rest too
-            if need.any():
-                self._fill(img, fmap, need, t)
-            missing = missing & ~need
-            pyr.features[level] = fmap
-            if missing.any():
-                pyr.missing[level] = missing
-            else:
+                fmap = pyr.features[level] = torch.zeros(
+                    img.shape + (self.net.config["out_channels"],), device=self.device, dtype=self.store_dtype)
+            self._fill(img, fmap, need, t)
+            if need is missing:
                 pyr.missing.pop(level, None)
+            else:
+                pyr.missing[level] = missing & ~need
         return fmap
 
     @staticmethod
@@ -478,15 +503,10 @@ class DeepTracker:
         """The tower over the ``t``-px tiles of ``img`` marked in ``need``, written into ``fmap``: each run
         of marked tiles along a row of tiles in one crop of the reflect-padded image (equal crops
         batched, at most about ``tile_pixels`` output pixels per tower call)."""
-        h, w = img.shape
         padded = cv2.copyMakeBorder(img, HALF_RF, HALF_RF, HALF_RF, HALF_RF, cv2.BORDER_REFLECT_101)
         crops: dict[tuple[int, int], list[tuple[int, int]]] = {}  # (rows, cols) -> top-left corners
-        for r in range(need.shape[0]):
-            row = np.concatenate([[False], need[r], [False]])
-            edges = np.flatnonzero(row[1:] != row[:-1])
-            for a, b in zip(edges[::2], edges[1::2]):
-                y, x = r * t, a * t
-                crops.setdefault((min(t, h - y), min(b * t, w) - x), []).append((y, x))
+        for y, x, rh, rw in _runs(need, t, img.shape):
+            crops.setdefault((rh, rw), []).append((y, x))
         for (rh, rw), corners in crops.items():
             step = max(1, self.options["tile_pixels"] // (rh * rw))
             for a in range(0, len(corners), step):

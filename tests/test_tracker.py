@@ -595,6 +595,16 @@ def test_touched_tiles_are_those_the_boxes_overlap():
     np.testing.assert_array_equal(DeepTracker._touched(boxes, (3, 4), 32), want)
 
 
+def test_tile_runs_cover_the_marked_tiles_cut_to_the_image():
+    from cvdeeppt.tracker import HALF_RF, _runs, _runs_cost
+
+    grid = np.array([[True, True, False, True], [False, False, False, False], [False, True, True, True]])
+    runs = _runs(grid, 32, (70, 100))  # tiles of the last row and column cut to 6 and 4 px
+    assert runs == [(0, 0, 32, 64), (0, 96, 32, 4), (64, 32, 6, 68)]
+    assert _runs_cost(grid, 32, (70, 100)) == sum((r + 2 * HALF_RF) * (c + 2 * HALF_RF) for _, _, r, c in runs)
+    assert _runs(np.zeros((2, 2), bool), 32, (64, 64)) == []
+
+
 def test_a_track_call_hashes_each_image_once(pair, points, monkeypatch):
     import cvdeeppt.tracker as tracker_module
 
