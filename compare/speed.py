@@ -139,8 +139,10 @@ def _dtypes(tracker) -> str:
 
 
 def _profile(frames, pts, runs, options=None) -> Dict[str, Dict[str, float]]:
-    """Seconds of Deep-PT's stages on the first pair (cold), per ``(model, precision)`` of ``runs``
-    (``options``: further ``DeepTracker`` options; the run's precision wins)."""
+    """Seconds of Deep-PT's stages in one cold call on the first pair, per ``(model, precision)`` of
+    ``runs`` (``options``: further ``DeepTracker`` options; the run's precision wins): the tower of each
+    image (the feature maps the call computes, whole levels or tiles, timed inside it; not the scale
+    search's query patches) and the rest of the call (matching, score head, refinement, checks)."""
     from cvdeeppt import DeepTracker
 
     out = {}
@@ -151,18 +153,23 @@ def _profile(frames, pts, runs, options=None) -> Dict[str, Dict[str, float]]:
         tr = DeepTracker(model, **{**(options or {}), "precision": prec})
         tr.track(a, b, p[:16], **kw)  # one-off set-up
         tr.clear_cache()
-        row = {"dtype": _dtypes(tr)}
-        levels = range(tr.max_level(a.shape, LK_PARAMS["maxLevel"]) + 1)
-        for name, img in (("tower_prev", a), ("tower_next", b)):
+        stage = {tr.pyramid(a): "tower_prev", tr.pyramid(b): "tower_next"}  # (the call finds them cached)
+        row = {"dtype": _dtypes(tr), "tower_prev": 0.0, "tower_next": 0.0}
+        features = tr.features
+
+        def timed(pyr, *args, _row=row, _stage=stage, _features=features, **kwargs):
             t0 = time.perf_counter()
-            pyr = tr.pyramid(img)
-            for level in levels:
-                tr.features(pyr, level)
-            row[name] = time.perf_counter() - t0
+            try:
+                return _features(pyr, *args, **kwargs)
+            finally:
+                if pyr in _stage:
+                    _row[_stage[pyr]] += time.perf_counter() - t0
+
+        tr.features = timed
         t0 = time.perf_counter()
         tr.track(a, b, p, **kw)
-        row["match_score_refine"] = time.perf_counter() - t0
-        row["total"] = row["tower_prev"] + row["tower_next"] + row["match_score_refine"]
+        row["total"] = time.perf_counter() - t0
+        row["match_score_refine"] = row["total"] - row["tower_prev"] - row["tower_next"]
         out[f"{model} {prec}"] = row
     return out
 

@@ -97,7 +97,8 @@ DEFAULTS = {
                               # whose search centres share a tile of this many px (per level) are correlated
                               # together, one matrix product with the map region they cover, not gathered one
                               # by one (0: always gathered; bf16 and CUDA always gather)
-    "tile_pixels": 1 << 19,   # the tower runs over strips of about this many output pixels (bounds memory)
+    "tile_pixels": 3 << 16,   # the tower runs over strips of about this many output pixels (bounds memory; strips
+                              # that stay in cache: 5 to 30 % faster than 1 << 19 on an AVX2 CPU)
     "lazy_tile": 32,          # > 0: a level's feature map is computed by tiles of this many px, only those the
                               # searches reach (few points on a large image: the same vectors, less tower),
                               # the others when something asks for them (0: always the whole map)
@@ -1155,7 +1156,10 @@ class DeepTracker:
                 pl = p / s
                 q = np.stack([np.clip(np.rint(pl[:, 0]), 0, lw - 1), np.clip(np.rint(pl[:, 1]), 0, lh - 1)], 1)
                 qm = shift = q  # the search centres: the query pixel moved by the point's flow
-                prev_map = self.features(prev_pyr, level, _boxes(q, 0, lh, lw))
+                # the query pixels, and with the backward check the windows around them, which it searches:
+                # both at once, so a cold call decides tiles or whole map once for them
+                reach = RADIUS if self.options["fb_check"] > 0 else 0
+                prev_map = self.features(prev_pyr, level, _boxes(q, reach, lh, lw))
             else:  # the query vectors only, from the resized images' patches (no feature map is kept)
                 pl, q, pairs = pf / s, np.empty_like(pf), []
                 for f, rows in groups.items():

@@ -37,6 +37,9 @@ def test_quick_run_prints_and_writes_every_table(tmp_path, capsys):
         # point scored low), and no two overlap
         assert all(row[name] > 0 for name in speed.SECTIONS if name != "resized query patches")
         assert 0 <= row["the rest"] < row["total"]
+    for row in result["profile"].values():  # the towers timed inside the cold call: parts of its total
+        assert row["tower_prev"] > 0 and row["tower_next"] > 0 and row["match_score_refine"] > 0
+        assert row["total"] == pytest.approx(row["tower_prev"] + row["tower_next"] + row["match_score_refine"])
     for mode in ("video", "cold"):
         assert set(result["headline"][mode]) == {"deep", "deep_fast", "klt_fb", "dis"}
         assert all(t > 0 for t in result["headline"][mode].values())
