@@ -169,24 +169,30 @@ def _boxes(centre: np.ndarray, radius: int, h: int, w: int) -> np.ndarray:
                      np.clip(cx + radius, 0, w - 1), np.clip(cy + radius, 0, h - 1)], 1).astype(np.int64)
 
 
-def _runs(grid: np.ndarray, t: int, shape: tuple[int, int]) -> list[tuple[int, int, int, int]]:
-    """The runs of marked ``t``-px tiles along each row of the bool ``grid`` over an image of ``shape``:
-    ``(y, x, rows, cols)`` in pixels (the last row and column of tiles cut to the image)."""
-    h, w = shape
+#: widths (in tiles) of the crops that :func:`_crops` cuts runs of tiles into: few distinct tower inputs, so
+#: the allocator reuses their blocks (a new shape per call grows the heap by the activations' size)
+_CROP_TILES = (4, 2, 1)
+
+
+def _crops(grid: np.ndarray) -> list[tuple[int, int, int]]:
+    """The marked tiles of the bool ``grid``, exactly, as ``(row, column, width)`` crops (in tiles) along
+    its rows: each run cut into widths of :data:`_CROP_TILES`, widest first."""
     out = []
     for r in np.flatnonzero(grid.any(1)):
         row = np.concatenate([[False], grid[r], [False]])
         edges = np.flatnonzero(row[1:] != row[:-1])
         for a, b in zip(edges[::2], edges[1::2]):
-            y, x = int(r) * t, int(a) * t
-            out.append((y, x, min(t, h - y), min(int(b) * t, w) - x))
+            a = int(a)
+            while a < b:
+                k = next(k for k in _CROP_TILES if k <= b - a)
+                out.append((int(r), a, k))
+                a += k
     return out
 
 
-def _runs_cost(grid: np.ndarray, t: int, shape: tuple[int, int]) -> int:
-    """The tower's input pixels for the marked tiles of ``grid``, computed by :func:`_runs` (each run with
-    its margins)."""
-    return sum((rh + 2 * HALF_RF) * (rw + 2 * HALF_RF) for _, _, rh, rw in _runs(grid, t, shape))
+def _crops_cost(grid: np.ndarray, t: int) -> int:
+    """The tower's input pixels for the marked ``t``-px tiles of ``grid`` (:func:`_crops`, margins included)."""
+    return sum((t + 2 * HALF_RF) * (k * t + 2 * HALF_RF) for _, _, k in _crops(grid))
 
 
 def _capped(criteria, iterations: int, epsilon: float) -> tuple:
@@ -468,8 +474,8 @@ class DeepTracker:
                 # tiles cost their margins, a whole map none: where the tiles asked for cost nearly as much
                 # as all those missing, all of them
                 rest = (img.shape[0] + 2 * HALF_RF) * (img.shape[1] + 2 * HALF_RF) if fmap is None else \
-                    _runs_cost(missing, t, img.shape)
-                if _runs_cost(need, t, img.shape) >= self.options["lazy_share"] * rest:
+                    _crops_cost(missing, t)
+                if _crops_cost(need, t) >= self.options["lazy_share"] * rest:
                     need = missing
             if fmap is None and need is missing:
                 fmap = pyr.features[level] = self._dense(img)
@@ -501,22 +507,29 @@ class DeepTracker:
         return marks.cumsum(0).cumsum(1)[:gh, :gw] > 0
 
     def _fill(self, img: np.ndarray, fmap: torch.Tensor, need: np.ndarray, t: int) -> None:
-        """The tower over the ``t``-px tiles of ``img`` marked in ``need``, written into ``fmap``: each run
-        of marked tiles along a row of tiles in one crop of the reflect-padded image (equal crops
-        batched, at most about ``tile_pixels`` output pixels per tower call)."""
+        """The tower over the ``t``-px tiles of ``img`` marked in ``need``, written into ``fmap``: crops of the
+        reflect-padded image (:func:`_crops`; padded further past the last row and column of tiles, so
+        every crop of a width has one shape), batched by width in powers of two up to about
+        ``tile_pixels`` input pixels per tower call (few distinct shapes)."""
+        h, w = img.shape
+        gh, gw = need.shape
         padded = cv2.copyMakeBorder(img, HALF_RF, HALF_RF, HALF_RF, HALF_RF, cv2.BORDER_REFLECT_101)
-        crops: dict[tuple[int, int], list[tuple[int, int]]] = {}  # (rows, cols) -> top-left corners
-        for y, x, rh, rw in _runs(need, t, img.shape):
-            crops.setdefault((rh, rw), []).append((y, x))
-        for (rh, rw), corners in crops.items():
-            step = max(1, self.options["tile_pixels"] // (rh * rw))
-            for a in range(0, len(corners), step):
-                part = corners[a:a + step]
-                batch = torch.from_numpy(np.stack([padded[y:y + rh + 2 * HALF_RF, x:x + rw + 2 * HALF_RF]
-                                                   for y, x in part])).to(self.device, torch.float32)
-                out = self.tower(normalize(batch)[:, None]).permute(0, 2, 3, 1)
+        padded = np.pad(padded, ((0, gh * t - h), (0, gw * t - w)))  # (only outputs off the image see it)
+        by_width: dict[int, list[tuple[int, int]]] = {}
+        for r, c, k in _crops(need):
+            by_width.setdefault(k, []).append((r * t, c * t))
+        for k, corners in by_width.items():
+            ch, cw = t + 2 * HALF_RF, k * t + 2 * HALF_RF
+            most = 1 << max(0, (self.options["tile_pixels"] // (ch * cw)).bit_length() - 1)
+            a = 0
+            while a < len(corners):
+                n = min(most, 1 << ((len(corners) - a).bit_length() - 1))  # the largest power of two left
+                part = corners[a:a + n]
+                a += n
+                batch = torch.from_numpy(np.stack([padded[y:y + ch, x:x + cw] for y, x in part]))
+                out = self.tower(normalize(batch.to(self.device, torch.float32))[:, None]).permute(0, 2, 3, 1)
                 for (y, x), o in zip(part, out):
-                    fmap[y:y + rh, x:x + rw] = o
+                    fmap[y:y + t, x:x + k * t] = o[:h - y, :w - x]
 
     def _dense(self, img: np.ndarray) -> torch.Tensor:
         """The tower over a reflect-padded image, in strips of rows (valid convolutions: exact)."""

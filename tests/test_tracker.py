@@ -595,14 +595,21 @@ def test_touched_tiles_are_those_the_boxes_overlap():
     np.testing.assert_array_equal(DeepTracker._touched(boxes, (3, 4), 32), want)
 
 
-def test_tile_runs_cover_the_marked_tiles_cut_to_the_image():
-    from cvdeeppt.tracker import HALF_RF, _runs, _runs_cost
+def test_crops_cover_the_marked_tiles_exactly_in_few_widths():
+    from cvdeeppt.tracker import HALF_RF, _crops, _crops_cost
 
-    grid = np.array([[True, True, False, True], [False, False, False, False], [False, True, True, True]])
-    runs = _runs(grid, 32, (70, 100))  # tiles of the last row and column cut to 6 and 4 px
-    assert runs == [(0, 0, 32, 64), (0, 96, 32, 4), (64, 32, 6, 68)]
-    assert _runs_cost(grid, 32, (70, 100)) == sum((r + 2 * HALF_RF) * (c + 2 * HALF_RF) for _, _, r, c in runs)
-    assert _runs(np.zeros((2, 2), bool), 32, (64, 64)) == []
+    grid = np.zeros((3, 12), bool)
+    grid[0, :2] = grid[0, 3] = True
+    grid[2, 1:12] = True  # a run of 11 tiles: 4 + 4 + 2 + 1
+    crops = _crops(grid)
+    assert crops == [(0, 0, 2), (0, 3, 1), (2, 1, 4), (2, 5, 4), (2, 9, 2), (2, 11, 1)]
+    covered = np.zeros_like(grid)
+    for r, c, k in crops:
+        assert not covered[r, c:c + k].any()
+        covered[r, c:c + k] = True
+    np.testing.assert_array_equal(covered, grid)
+    assert _crops_cost(grid, 32) == sum((32 + 2 * HALF_RF) * (k * 32 + 2 * HALF_RF) for _, _, k in crops)
+    assert _crops(np.zeros((2, 2), bool)) == []
 
 
 def test_a_track_call_hashes_each_image_once(pair, points, monkeypatch):
