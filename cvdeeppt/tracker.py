@@ -98,7 +98,7 @@ DEFAULTS = {
                               # together, one matrix product with the map region they cover, not gathered one
                               # by one (0: always gathered; bf16 and CUDA always gather)
     "tile_pixels": 3 << 16,   # the tower runs over strips of about this many output pixels (bounds memory; strips
-                              # that stay in cache: 5 to 30 % faster than 1 << 19 on an AVX2 CPU)
+                              # that stay in cache run faster than 1 << 19 did on an AVX2 CPU, see the README)
     "lazy_tile": 32,          # > 0: a level's feature map is computed by tiles of this many px, only those the
                               # searches reach (few points on a large image: the same vectors, less tower),
                               # the others when something asks for them (0: always the whole map)
