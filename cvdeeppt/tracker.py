@@ -480,16 +480,16 @@ class DeepTracker:
             if fmap is None and need is missing:
                 fmap = pyr.features[level] = self._dense(img)
                 return fmap
-            if not need.any():
-                return fmap
             if fmap is None:
                 fmap = pyr.features[level] = torch.zeros(
                     img.shape + (self.net.config["out_channels"],), device=self.device, dtype=self.store_dtype)
-            self._fill(img, fmap, need, t)
-            if need is missing:
-                pyr.missing.pop(level, None)
-            else:
-                pyr.missing[level] = missing & ~need
+                pyr.missing[level] = missing
+            if need.any():
+                self._fill(img, fmap, need, t)
+                if need is missing:
+                    pyr.missing.pop(level, None)
+                else:
+                    pyr.missing[level] = missing & ~need
         return fmap
 
     @staticmethod

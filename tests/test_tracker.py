@@ -579,6 +579,11 @@ def test_lazy_maps_track_as_whole_maps_and_compute_only_the_tiles_searched(pair,
     many = DeepTracker()
     _track(many, pair, points)
     assert not many.pyramid(pair[0]).missing and not many.pyramid(pair[1]).missing
+    # no box: nothing computed yet, the map all zeros and all missing
+    empty = DeepTracker()
+    pyr = empty.pyramid(pair[0])
+    fmap = empty.features(pyr, 0, np.zeros((0, 4), np.int64))
+    assert fmap.shape == full.shape and not fmap.any() and pyr.missing[0].all()
     # a share of 0: the whole map at the first search
     eager = DeepTracker(lazy_share=0.0)
     _track(eager, pair, few)
