@@ -2,8 +2,9 @@
 
 Each argument is an output folder of ``python -m compare`` (its ``results.json`` and ``run.json``).
 For every run after the first, and every method and dataset the run shares with ``BASE``, prints the
-change of the main accuracy figures in percentage points: within 1 / 2 / 3 px (``acc1`` to ``acc3``)
-and the share kept (status 1) on flow and homography sets, the inliers within 3 / 5 px on MIS sets.
+change of the main accuracy figures in percentage points: within 1 / 2 / 3 px (``acc1`` to ``acc3``),
+the share kept (status 1) and the kept points' share within 3 px (``acc3_kept``) on flow and homography
+sets, the inliers within 3 / 5 px on MIS sets.
 ``BASE``'s own figures head the table. A run is named by the ``--option`` values it has and ``BASE``
 lacks (``run.json``'s ``deep_options``), else by its folder. This is how an option's alternatives are
 compared: one ``python -m compare ... --option KEY=VALUE`` run per value against the run without it,
@@ -23,7 +24,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 __all__ = ["main", "build_parser", "load_run", "run_label", "differences", "markdown"]
 
 # main subset -> the figures compared there (label, key in results.json)
-FIGURES = {"all": (("1 px", "acc1"), ("2 px", "acc2"), ("3 px", "acc3"), ("kept", "kept")),
+FIGURES = {"all": (("1 px", "acc1"), ("2 px", "acc2"), ("3 px", "acc3"), ("kept", "kept"),
+                   ("kept 3 px", "acc3_kept")),
            "homography": (("inl. 3 px", "inlier3"), ("inl. 5 px", "inlier5"), ("kept", "kept"))}
 
 

@@ -12,8 +12,9 @@ from compare.diff import differences, load_run, main, markdown, run_label
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _flow(acc1, acc2, acc3, kept):
-    return {"acc1": acc1, "acc2": acc2, "acc3": acc3, "acc5": acc3, "kept": kept, "n_points": 100}
+def _flow(acc1, acc2, acc3, kept, acc3_kept=None):
+    out = {"acc1": acc1, "acc2": acc2, "acc3": acc3, "acc5": acc3, "kept": kept, "n_points": 100}
+    return out if acc3_kept is None else {**out, "acc3_kept": acc3_kept}
 
 
 def _write_run(folder: Path, results: dict, options: dict) -> Path:
@@ -29,23 +30,26 @@ def _mis(inl3, inl5, kept):
 
 def test_changes_are_percentage_points_against_the_base(tmp_path):
     base = _write_run(tmp_path / "base", {
-        "kitti": {"all": {"deep": _flow(0.80, 0.85, 0.90, 0.70), "klt": _flow(0.5, 0.6, 0.7, 0.9)},
+        "kitti": {"all": {"deep": _flow(0.80, 0.85, 0.90, 0.70, 0.96), "klt": _flow(0.5, 0.6, 0.7, 0.9)},
                   "motion<=18": {"deep": _flow(0.9, 0.9, 0.9, 0.9)}},
         "mis": _mis(0.9, 0.95, 0.8)}, {"precision": "mixed"})
     run = _write_run(tmp_path / "lvl", {
-        "kitti": {"all": {"deep": _flow(0.825, 0.85, 0.88, 0.75)}},
+        "kitti": {"all": {"deep": _flow(0.825, 0.85, 0.88, 0.75, 0.95)}},
         "mis": _mis(0.91, None, 0.8)}, {"precision": "mixed", "level_step": 1, "scales": [0.75, 1.33]})
     diff = differences(load_run(base), [load_run(run)])
     assert diff["methods"] == ["deep", "klt"]
-    assert diff["base"]["deep"]["kitti"] == {"acc1": 0.80, "acc2": 0.85, "acc3": 0.90, "kept": 0.70}
+    assert diff["base"]["deep"]["kitti"] == {"acc1": 0.80, "acc2": 0.85, "acc3": 0.90, "kept": 0.70, "acc3_kept": 0.96}
+    assert diff["base"]["klt"]["kitti"]["acc3_kept"] is None  # (a run without the figure)
     ch = diff["runs"][0]["changes"]
-    assert ch["deep"]["kitti"] == pytest.approx({"acc1": 2.5, "acc2": 0.0, "acc3": -2.0, "kept": 5.0})
+    assert ch["deep"]["kitti"] == pytest.approx({"acc1": 2.5, "acc2": 0.0, "acc3": -2.0, "kept": 5.0,
+                                                 "acc3_kept": -1.0})
     assert ch["deep"]["mis"]["inlier3"] == pytest.approx(1.0) and ch["deep"]["mis"]["inlier5"] is None
     assert "klt" not in ch  # the run has no klt: no row of changes for it
     assert diff["runs"][0]["label"] == "level_step=1 scales=0.75,1.33"  # what differs from the base
     text = markdown(diff)
-    assert "| base (%) | 80.0 / 85.0 / 90.0 / 70.0 | 90.0 / 95.0 / 80.0 |" in text
-    assert "| level_step=1 scales=0.75,1.33 | +2.5 / +0.0 / -2.0 / +5.0 | +1.0 / — / +0.0 |" in text
+    assert "kitti 1 px / 2 px / 3 px / kept / kept 3 px" in text
+    assert "| base (%) | 80.0 / 85.0 / 90.0 / 70.0 / 96.0 | 90.0 / 95.0 / 80.0 |" in text
+    assert "| level_step=1 scales=0.75,1.33 | +2.5 / +0.0 / -2.0 / +5.0 / -1.0 | +1.0 / — / +0.0 |" in text
     assert "### klt" in text and "| level_step=1 scales=0.75,1.33 | — | — |" in text
 
 
