@@ -2,7 +2,7 @@
 
 ::
 
-    python -m compare.sweep --vary level_step=1 --vary "fallback_spread=2 fallback_affine=4" \\
+    python -m compare.sweep --vary coarse_floor=1 --vary "fallback_spread=2 fallback_affine=4" \\
         [--vary-file FILE] [--out DIR] [python -m compare arguments: datasets, --methods, --option ...]
 
 Runs ``python -m compare`` with the given arguments once as they are (the base, into ``DIR/base``) and

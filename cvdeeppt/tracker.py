@@ -37,8 +37,10 @@ DEFAULTS = {
                               # motion is within this (px, larger coordinate) of the median motion of its
                               # `neighbours` nearest trusted points (it stays where it went; 0, neighbours 0
                               # or no other trusted point: off; resized matches are not checked)
-    "level_step": 2,          # coarse-to-fine searches every this many levels from the top down, then
-                              # level 0 (3, 1, 0 for maxLevel 3); 1: every level
+    "level_step": 1,          # coarse-to-fine searches every this many levels from the top down to
+    "coarse_floor": 2,        # this level (the top level at least), then level 0 (3, 2, 0 for maxLevel 3:
+                              # level 1's map would cost a quarter of level 0's tower, level 2's a sixteenth;
+                              # the defaults were level_step 2 and floor 1 before: 3, 1, 0)
     "keep_initial": False,    # also search around the initial guess at every level below the top
     "klt_hypothesis": False,  # also search, at level 0, around where pyramidal Lucas-Kanade went
     "neighbours": 8,          # > 0: also search, at level 0, around the median motion of this many nearest
@@ -1138,9 +1140,10 @@ class DeepTracker:
         return est, sc, border
 
     def _levels(self, top: int) -> list[int]:
-        """The levels coarse-to-fine visits: every ``level_step``-th from ``top`` down, then level 0."""
-        levels = list(range(top, 0, -self.options["level_step"]))
-        return levels + [0]
+        """The levels coarse-to-fine visits: every ``level_step``-th from ``top`` down to ``coarse_floor``
+        (``top`` itself at least), then level 0."""
+        levels = [lv for lv in range(top, 0, -self.options["level_step"]) if lv >= self.options["coarse_floor"]]
+        return (levels or [top] * (top > 0)) + [0]
 
     @torch.inference_mode()
     def _deep_chunk(self, prev_pyr, next_pyr, p, initial, extras, top, keep_initial=True, scale=1.0, query=None):

@@ -187,11 +187,17 @@ def test_fallback_places_untrackable_points_by_their_found_neighbours():
 
 
 def test_coarse_to_fine_visits_every_level_step_th_level_and_computes_only_those(pair, points):
-    assert DeepTracker()._levels(3) == [3, 1, 0] and DeepTracker()._levels(4) == [4, 2, 0]
-    assert DeepTracker(level_step=1)._levels(3) == [3, 2, 1, 0] and DeepTracker(level_step=5)._levels(3) == [3, 0]
-    tracker = DeepTracker(fb_check=0.0)
-    tracker.track(pair[0], pair[1], points, max_level=3)
-    assert sorted(tracker.pyramid(pair[0]).features) == sorted(tracker.pyramid(pair[1]).features) == [0, 1, 3]
+    default = DeepTracker()
+    assert [default._levels(t) for t in range(5)] == [[0], [1, 0], [2, 0], [3, 2, 0], [4, 3, 2, 0]]
+    old = DeepTracker(level_step=2, coarse_floor=1)  # the defaults before coarse_floor
+    assert [old._levels(t) for t in range(6)] == [[0], [1, 0], [2, 0], [3, 1, 0], [4, 2, 0], [5, 3, 1, 0]]
+    assert DeepTracker(coarse_floor=1)._levels(3) == [3, 2, 1, 0] and DeepTracker(level_step=5)._levels(3) == [3, 0]
+    assert DeepTracker(level_step=2, coarse_floor=2)._levels(3) == [3, 0]  # (the top is searched whatever the floor)
+    assert DeepTracker(coarse_floor=4)._levels(3) == [3, 0] and DeepTracker(coarse_floor=4)._levels(1) == [1, 0]
+    for kw, computed in (({}, [0, 2, 3]), ({"level_step": 2, "coarse_floor": 1}, [0, 1, 3])):
+        tracker = DeepTracker(fb_check=0.0, **kw)
+        tracker.track(pair[0], pair[1], points, max_level=3)
+        assert sorted(tracker.pyramid(pair[0]).features) == sorted(tracker.pyramid(pair[1]).features) == computed
 
 
 def test_backward_pass_searches_no_initial_window(pair, points, monkeypatch):

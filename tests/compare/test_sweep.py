@@ -15,6 +15,21 @@ def test_variants_from_text_and_their_folders():
     assert variant_folder(["scales=0.8,1.25"]) == "scales=0.8,1.25" and variant_folder(["a=x/y"]) == "a=x_y"
 
 
+def test_each_variant_of_the_tuning_file_is_valid_and_changes_a_packaged_models_defaults():
+    from pathlib import Path
+
+    import cvdeeppt
+    from cvdeeppt.tracker import _check_options
+
+    variants = read_variants((Path(methods_mod.__file__).parent / "tuning.txt").read_text())
+    bases = [{**cvdeeppt.DEFAULTS, **own} for own in cvdeeppt.MODEL_DEFAULTS.values()]
+    assert len(variants) > 40
+    for words in variants:
+        options = methods_mod.parse_deep_options(words)
+        _check_options(options)  # raises on an unknown name or a bad value
+        assert any(base[k] != v for base in bases for k, v in options.items()), f"{words} is a base"
+
+
 @needs_deep
 def test_a_sweep_runs_each_variant_once_and_resumes(tmp_path, chairs_root, capsys):
     out = tmp_path / "sweep"
@@ -32,7 +47,7 @@ def test_a_sweep_runs_each_variant_once_and_resumes(tmp_path, chairs_root, capsy
     diff = json.loads((out / "diff.json").read_text())
     assert [r["label"] for r in diff["runs"]] == ["refine=false", "fb_check=2 neighbours=4"]
     changes = diff["runs"][0]["changes"]
-    assert changes["klt"]["chairs"] == {"acc1": 0.0, "acc2": 0.0, "acc3": 0.0, "kept": 0.0}  # options leave KLT
+    assert changes["klt"]["chairs"] == {"acc1": 0.0, "acc2": 0.0, "acc3": 0.0, "kept": 0.0, "acc3_kept": 0.0}  # options leave KLT
     base = json.loads((out / "base" / "results.json").read_text())["chairs"]["all"]["deep_fast"]
     raw = json.loads((out / "refine=false" / "results.json").read_text())["chairs"]["all"]["deep_fast"]
     assert changes["deep_fast"]["chairs"]["acc1"] == pytest.approx(100 * (raw["acc1"] - base["acc1"]))
