@@ -192,7 +192,8 @@ def test_coarse_to_fine_visits_every_level_step_th_level_and_computes_only_those
     old = DeepTracker(level_step=2, coarse_floor=1)  # the defaults before coarse_floor
     assert [old._levels(t) for t in range(6)] == [[0], [1, 0], [2, 0], [3, 1, 0], [4, 2, 0], [5, 3, 1, 0]]
     assert DeepTracker(coarse_floor=1)._levels(3) == [3, 2, 1, 0] and DeepTracker(level_step=5)._levels(3) == [3, 0]
-    assert DeepTracker(level_step=2, coarse_floor=2)._levels(3) == [3, 0]  # (the top is searched whatever the floor)
+    assert DeepTracker(level_step=2, coarse_floor=2)._levels(3) == [3, 0]
+    # the top is searched whatever the floor
     assert DeepTracker(coarse_floor=4)._levels(3) == [3, 0] and DeepTracker(coarse_floor=4)._levels(1) == [1, 0]
     for kw, computed in (({}, [0, 2, 3]), ({"level_step": 2, "coarse_floor": 1}, [0, 1, 3])):
         tracker = DeepTracker(fb_check=0.0, **kw)

@@ -47,7 +47,8 @@ def test_a_sweep_runs_each_variant_once_and_resumes(tmp_path, chairs_root, capsy
     diff = json.loads((out / "diff.json").read_text())
     assert [r["label"] for r in diff["runs"]] == ["refine=false", "fb_check=2 neighbours=4"]
     changes = diff["runs"][0]["changes"]
-    assert changes["klt"]["chairs"] == {"acc1": 0.0, "acc2": 0.0, "acc3": 0.0, "kept": 0.0, "acc3_kept": 0.0}  # options leave KLT
+    # options leave KLT
+    assert changes["klt"]["chairs"] == {"acc1": 0.0, "acc2": 0.0, "acc3": 0.0, "kept": 0.0, "acc3_kept": 0.0}
     base = json.loads((out / "base" / "results.json").read_text())["chairs"]["all"]["deep_fast"]
     raw = json.loads((out / "refine=false" / "results.json").read_text())["chairs"]["all"]["deep_fast"]
     assert changes["deep_fast"]["chairs"]["acc1"] == pytest.approx(100 * (raw["acc1"] - base["acc1"]))
