@@ -72,6 +72,13 @@ DEFAULTS = {
                               # fallback's guess, where it is not found (scale is a surface's; 0: off)
     "scale_margin": 4.0,      # ... (votes; 0: any factor with more votes than no resizing wins; the regions
                               # are the scale_votes nearest among at most neighbour_pool points)
+    "dis_check": 0.0,         # > 0: after the fallback, a point moves to where cv2's DIS dense flow (preset
+                              # MEDIUM, computed both ways) takes it where DIS's backward flow returns within
+                              # this (px, larger coordinate) and the win_size patch there correlates (NCC)
+                              # with the point's by at least dis_margin more than at the tracker's result;
+                              # its status stays (0: off; 0.5 gains on the shared real pairs, loses on the
+                              # generated MIS-like set, see the README)
+    "dis_margin": 0.05,       # ... (NCC difference, in [-1, 1] units)
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
@@ -204,6 +211,43 @@ def _capped(criteria, iterations: int, epsilon: float) -> tuple:
     count = count if kind & cv2.TERM_CRITERIA_COUNT else 30
     eps = eps if kind & cv2.TERM_CRITERIA_EPS else 0.01
     return cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, min(int(count), iterations), max(float(eps), epsilon)
+
+
+# the DIS hypothesis runs on images with both sides at least this (OpenCV 5.1's DIS rejects images under
+# about 9 px and crashes on some under 16 px high) and under cv2.remap's SHRT_MAX
+_DIS_MIN_SIDE = 32
+# rows per cv2.remap call (its maps must stay under SHRT_MAX rows and columns)
+_REMAP_ROWS = 1 << 14
+
+
+def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int) -> np.ndarray:
+    """``img`` bilinearly sampled at ``(mx, my)`` (n, m) float32, in row blocks cv2.remap accepts."""
+    parts = [cv2.remap(img, mx[a:a + _REMAP_ROWS], my[a:a + _REMAP_ROWS], cv2.INTER_LINEAR, borderMode=border)
+             for a in range(0, len(mx), _REMAP_ROWS)]
+    return np.concatenate(parts).reshape(len(mx), mx.shape[1], *img.shape[2:])
+
+
+def _sample(field: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """``field`` (H, W, C) float32 bilinearly sampled at ``at`` (n, 2) (x, y), the border replicated: (n, C)."""
+    xy = at.astype(np.float32)
+    return _remap(field, xy[:, :1].copy(), xy[:, 1:].copy(), cv2.BORDER_REPLICATE).reshape(len(at), -1)
+
+
+def _patches(gray: np.ndarray, centres: np.ndarray, win_size) -> np.ndarray:
+    """The ``win_size`` (w, h) patches of ``gray`` (float32) centred on ``centres`` (n, 2), bilinear, the
+    border reflected: (n, h * w) float32."""
+    w, h = win_size
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32) - (w - 1) / 2, np.arange(h, dtype=np.float32) - (h - 1) / 2)
+    c = centres.astype(np.float32)
+    mx, my = c[:, :1, None] + gx[None], c[:, 1:, None] + gy[None]  # (n, h, w): rows of w samples
+    return _remap(gray, mx.reshape(-1, w), my.reshape(-1, w), cv2.BORDER_REFLECT_101).reshape(len(c), h * w)
+
+
+def _ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Normalised cross-correlation of the rows of ``a`` and ``b`` (n, m): (n,) in [-1, 1] (0 for a flat row)."""
+    a = a - a.mean(1, keepdims=True)
+    b = b - b.mean(1, keepdims=True)
+    return (a * b).sum(1) / np.sqrt((a * a).sum(1) * (b * b).sum(1) + 1e-6)
 
 
 def _check_gray(name: str, img) -> None:
@@ -742,6 +786,9 @@ class DeepTracker:
         (where both do, the guess the matcher's logit prefers; each refined by Lucas-Kanade where it
         agrees) and keep ``found``
         False (a region's resized match and a point ``weak_check`` withdrew stay where they went).
+        With ``dis_check``, a point then moves to where OpenCV's DIS dense flow takes it where that
+        flow is consistent both ways and the point's ``win_size`` patch fits better there by
+        ``dis_margin`` (NCC); its ``found`` and score stay.
         ``min_eigenvalues`` is accepted for callers that ask for ``min_eig``; it is always computed.
         Bad arguments raise :class:`~cvdeeppt.InputError`.
         """
@@ -841,7 +888,32 @@ class DeepTracker:
             # match its neighbours doubt (it passed the backward check)
             out[idx] = self._fallback(prev_gray, next_gray, p, out[idx], found[idx], score[idx], win_size,
                                       criteria, min_eig_threshold, keep=(voted & inside) | doubted)
+        if fb and self.options["dis_check"] > 0 and _DIS_MIN_SIDE <= min(h, w) and max(h, w) < np.iinfo(np.int16).max:
+            out[idx] = self._dis_hypothesis(prev_gray, next_gray, p, out[idx], win_size)
         return TrackResult(out, found, score, min_eig)
+
+    def _dis_hypothesis(self, prev_gray, next_gray, p, est, win_size) -> np.ndarray:
+        """``est`` (n, 2), with each point moved to where DIS's dense flow takes it where that flow is
+        consistent both ways (``dis_check``) and the point's ``win_size`` patch correlates better there
+        (by ``dis_margin``) than at ``est``. Status is the caller's: it is not changed."""
+        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        forward, backward = dis.calc(prev_gray, next_gray, None), dis.calc(next_gray, prev_gray, None)
+        f = _sample(forward, p)
+        q = p + f
+        consistent = np.abs(f + _sample(backward, q)).max(1) < self.options["dis_check"]
+        h, w = prev_gray.shape
+        consistent &= (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
+        sel = np.flatnonzero(consistent & np.isfinite(est).all(1))
+        est = est.copy()
+        img0, img1 = prev_gray.astype(np.float32), next_gray.astype(np.float32)
+        step = max(1, (1 << 22) // (win_size[0] * win_size[1]))  # points per block: 16 MB per patch array
+        for a in range(0, len(sel), step):
+            s = sel[a:a + step]
+            query = _patches(img0, p[s], win_size)
+            gain = _ncc(query, _patches(img1, q[s], win_size)) - _ncc(query, _patches(img1, est[s], win_size))
+            moved = s[gain >= self.options["dis_margin"]]
+            est[moved] = q[moved].astype(est.dtype)
+        return est
 
     def _doubted(self, p, est, sc, on_border, eig, found, min_eig_threshold) -> np.ndarray:
         """Found points (bool per point) scoring under ``trust_threshold`` whose motion is more than

@@ -201,6 +201,34 @@ def test_coarse_to_fine_visits_every_level_step_th_level_and_computes_only_those
         assert sorted(tracker.pyramid(pair[0]).features) == sorted(tracker.pyramid(pair[1]).features) == computed
 
 
+def test_dis_hypothesis_moves_misplaced_points_to_a_consistent_dense_flow_and_leaves_right_ones(pair, points):
+    prev, nxt = pair
+    p = points.astype(np.float64)
+    truth = p * 1.01 + (3.5, -2.0)  # the pair's warp
+    inner = (np.abs(truth - (450, 120)) < (420, 90)).all(1)  # away from the reflected border
+    est = truth.astype(np.float32)
+    est[::2] += (6.0, -4.0)  # every other point misplaced
+    out = DeepTracker(dis_check=0.5)._dis_hypothesis(prev, nxt, p, est, (21, 21))
+    err = np.abs(out - truth).max(1)
+    wrong, right = np.zeros(len(p), bool), np.zeros(len(p), bool)
+    wrong[::2], right[1::2] = inner[::2], inner[1::2]
+    assert np.mean(err[wrong] < 0.5) > 0.95 and np.mean(err[right] < 0.1) > 0.99
+    assert np.mean((out[right] == est[right]).all(1)) > 0.95  # (a right point mostly stays exactly where it was)
+    assert np.array_equal(est[1::2], truth[1::2].astype(np.float32))  # the input is not modified
+    strict = DeepTracker(dis_check=0.5, dis_margin=2.0)._dis_hypothesis(prev, nxt, p, est, (21, 21))  # gains < 2
+    np.testing.assert_array_equal(strict, est)
+
+
+def test_dis_hypothesis_keeps_status_and_score_and_skips_small_images(pair, points):
+    prev, nxt = pair
+    on, off = DeepTracker(dis_check=0.5).track(prev, nxt, points), DeepTracker().track(prev, nxt, points)
+    np.testing.assert_array_equal(on.found, off.found)
+    np.testing.assert_array_equal(on.score, off.score)
+    thin = DeepTracker(dis_check=0.5)  # OpenCV's DIS crashes on some images under 16 px high: skipped under 32 px
+    res = thin.track(prev[100:112], nxt[100:112], points[:20] % (899, 11), max_level=0)
+    assert res.points.shape == (20, 2)
+
+
 def test_backward_pass_searches_no_initial_window(pair, points, monkeypatch):
     tracker = DeepTracker(neighbours=0, keep_initial=True, scales=())
     seen = []
