@@ -76,7 +76,7 @@ DEFAULTS = {
                               # MEDIUM, computed both ways) takes it where DIS's backward flow returns within
                               # this (px, larger coordinate) and the win_size patch there correlates (NCC)
                               # with the point's by at least dis_margin more than at the tracker's result;
-                              # its status stays (0: off; 0.5 gains on the shared real pairs, loses on the
+                              # its status stays (0: off; 0.5 gains on the shared flow pairs, loses on the
                               # generated MIS-like set, see the README)
     "dis_margin": 0.05,       # ... (NCC difference, in [-1, 1] units)
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
@@ -888,20 +888,23 @@ class DeepTracker:
             # match its neighbours doubt (it passed the backward check)
             out[idx] = self._fallback(prev_gray, next_gray, p, out[idx], found[idx], score[idx], win_size,
                                       criteria, min_eig_threshold, keep=(voted & inside) | doubted)
-        if fb and self.options["dis_check"] > 0 and _DIS_MIN_SIDE <= min(h, w) and max(h, w) < np.iinfo(np.int16).max:
+        if fb and self.options["dis_check"] > 0:
             out[idx] = self._dis_hypothesis(prev_gray, next_gray, p, out[idx], win_size)
         return TrackResult(out, found, score, min_eig)
 
     def _dis_hypothesis(self, prev_gray, next_gray, p, est, win_size) -> np.ndarray:
         """``est`` (n, 2), with each point moved to where DIS's dense flow takes it where that flow is
         consistent both ways (``dis_check``) and the point's ``win_size`` patch correlates better there
-        (by ``dis_margin``) than at ``est``. Status is the caller's: it is not changed."""
+        (by ``dis_margin``) than at ``est``. Status is the caller's: it is not changed. ``est`` as it was
+        on images DIS or cv2.remap cannot take (:data:`_DIS_MIN_SIDE`, SHRT_MAX)."""
+        h, w = prev_gray.shape
+        if min(h, w) < _DIS_MIN_SIDE or max(h, w) >= np.iinfo(np.int16).max:
+            return est
         dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
         forward, backward = dis.calc(prev_gray, next_gray, None), dis.calc(next_gray, prev_gray, None)
         f = _sample(forward, p)
         q = p + f
         consistent = np.abs(f + _sample(backward, q)).max(1) < self.options["dis_check"]
-        h, w = prev_gray.shape
         consistent &= (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
         sel = np.flatnonzero(consistent & np.isfinite(est).all(1))
         est = est.copy()
