@@ -72,13 +72,15 @@ DEFAULTS = {
                               # fallback's guess, where it is not found (scale is a surface's; 0: off)
     "scale_margin": 4.0,      # ... (votes; 0: any factor with more votes than no resizing wins; the regions
                               # are the scale_votes nearest among at most neighbour_pool points)
-    "dis_check": 0.0,         # > 0: after the fallback, a point moves to where cv2's DIS dense flow (preset
+    "dis_check": 0.5,         # > 0: after the fallback, a point moves to where cv2's DIS dense flow (preset
                               # MEDIUM, computed both ways) takes it where DIS's backward flow returns within
                               # this (px, larger coordinate) and the win_size patch there correlates (NCC)
                               # with the point's by at least dis_margin more than at the tracker's result;
-                              # its status stays (0: off; 0.5 gains on the shared flow pairs, loses on the
-                              # generated MIS-like set, see the README)
+                              # its status stays (0: off)
     "dis_margin": 0.05,       # ... (NCC difference, in [-1, 1] units)
+    "dis_saturation": 250,    # ... and only where neither patch (the point's, DIS's) holds a pixel at or above
+                              # this grey level: a specular highlight stays put while the surface under it
+                              # moves, and draws both DIS and the correlation to it (256: no such check)
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
@@ -243,6 +245,19 @@ def _patches(gray: np.ndarray, centres: np.ndarray, win_size) -> np.ndarray:
     return _remap(gray, mx.reshape(-1, w), my.reshape(-1, w), cv2.BORDER_REFLECT_101).reshape(len(c), h * w)
 
 
+def _holds(mask: np.ndarray, centres: np.ndarray, win_size) -> np.ndarray:
+    """Whether the ``win_size`` (w, h) patch around each of ``centres`` (n, 2), with every pixel its
+    bilinear samples touch (the border clamped), holds a True pixel of ``mask`` (H, W): (n,) bool."""
+    h, w = mask.shape
+    total = cv2.integral(mask.astype(np.uint8))  # (h + 1, w + 1) int32: sums of the pixels above and left
+    half = (np.asarray(win_size, np.float64) - 1) / 2
+    lo = np.floor(centres - half).astype(np.int64)
+    hi = np.floor(centres + half).astype(np.int64) + 1  # (bilinear: the pixel after the last sample's floor)
+    x0, y0 = np.clip(lo[:, 0], 0, w - 1), np.clip(lo[:, 1], 0, h - 1)
+    x1, y1 = np.clip(hi[:, 0], 0, w - 1) + 1, np.clip(hi[:, 1], 0, h - 1) + 1
+    return (total[y1, x1] - total[y0, x1] - total[y1, x0] + total[y0, x0]) > 0
+
+
 def _ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Normalised cross-correlation of the rows of ``a`` and ``b`` (n, m): (n,) in [-1, 1] (0 for a flat row)."""
     a = a - a.mean(1, keepdims=True)
@@ -265,7 +280,8 @@ _ZERO_OK = ("dense_pixels", "tile_dense_pixels", "neighbours", "scale_votes", "r
 _MAXIMA = {"scale_votes": 256,  # options with an upper bound (memory: a row of indices per point;
            "match_tile": 1024,  # a tile's product: its points times its region;
            "lazy_tile": 4096,   # a tile's tower input;
-           "lazy_share": 1.0}   # a share)
+           "lazy_share": 1.0,   # a share;
+           "dis_saturation": 256}  # a grey level, 256: no pixel is saturated)
 # the fallback's affine fit: the ridge on its linear part (px^2; among 0.3 to 300 on the shared pairs, 1 to 3
 # equal and best) and the largest gradient of the motion it believes (px per px; a steeper fit comes from
 # nearly collinear neighbours, not from a surface; 0.5 cost 0.2 point on Sintel, 1 nothing)
@@ -788,7 +804,8 @@ class DeepTracker:
         False (a region's resized match and a point ``weak_check`` withdrew stay where they went).
         With ``dis_check``, a point then moves to where OpenCV's DIS dense flow takes it where that
         flow is consistent both ways and the point's ``win_size`` patch fits better there by
-        ``dis_margin`` (NCC); its ``found`` and score stay.
+        ``dis_margin`` (NCC), unless either patch holds saturated pixels (``dis_saturation``); its
+        ``found`` and score stay.
         ``min_eigenvalues`` is accepted for callers that ask for ``min_eig``; it is always computed.
         Bad arguments raise :class:`~cvdeeppt.InputError`.
         """
@@ -895,8 +912,9 @@ class DeepTracker:
     def _dis_hypothesis(self, prev_gray, next_gray, p, est, win_size) -> np.ndarray:
         """``est`` (n, 2), with each point moved to where DIS's dense flow takes it where that flow is
         consistent both ways (``dis_check``) and the point's ``win_size`` patch correlates better there
-        (by ``dis_margin``) than at ``est``. Status is the caller's: it is not changed. ``est`` as it was
-        on images DIS or cv2.remap cannot take (:data:`_DIS_MIN_SIDE`, SHRT_MAX)."""
+        (by ``dis_margin``) than at ``est``, where neither patch holds a pixel at ``dis_saturation`` or
+        above. Status is the caller's: it is not changed. ``est`` as it was on images DIS or cv2.remap
+        cannot take (:data:`_DIS_MIN_SIDE`, SHRT_MAX)."""
         h, w = prev_gray.shape
         if min(h, w) < _DIS_MIN_SIDE or max(h, w) >= np.iinfo(np.int16).max:
             return est
@@ -908,6 +926,9 @@ class DeepTracker:
         consistent &= (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
         sel = np.flatnonzero(consistent & np.isfinite(est).all(1))
         est = est.copy()
+        lit = self.options["dis_saturation"]
+        if lit <= 255:
+            sel = sel[~_holds(prev_gray >= lit, p[sel], win_size) & ~_holds(next_gray >= lit, q[sel], win_size)]
         img0, img1 = prev_gray.astype(np.float32), next_gray.astype(np.float32)
         step = max(1, (1 << 22) // (win_size[0] * win_size[1]))  # points per block: 16 MB per patch array
         for a in range(0, len(sel), step):

@@ -138,7 +138,8 @@ def test_neighbour_flow_is_the_median_of_the_nearest_trusted_others():
 @pytest.mark.parametrize("budget", [2048.0, 1.0])
 def test_neighbours_find_points_beyond_their_own_reach(budget):
     """A 26 px shift without a pyramid: points guessed at zero motion are out of the +-18 px reach,
-    and found through the neighbours that were given the motion (on whole images and on crops)."""
+    and found through the neighbours that were given the motion (on whole images and on crops; the DIS
+    hypothesis, which would find them too, off)."""
     img = textured_image(200, 320)
     shift = np.float32([26.0, 3.0])
     nxt = cv2.warpAffine(img, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), (320, 200),
@@ -150,7 +151,7 @@ def test_neighbours_find_points_beyond_their_own_reach(budget):
     guess[lost] = pts[lost]
     err = {}
     for k in (0, 8):
-        r = DeepTracker(neighbours=k, feature_budget_mb=budget).track(img, nxt, pts, guess, max_level=0)
+        r = DeepTracker(neighbours=k, feature_budget_mb=budget, dis_check=0.0).track(img, nxt, pts, guess, max_level=0)
         err[k] = np.abs(r.points[lost] - (pts[lost] + shift)).max(1)
     assert np.median(err[0]) > 5 and np.quantile(err[8], 0.9) < 0.3, err
 
@@ -201,30 +202,59 @@ def test_coarse_to_fine_visits_every_level_step_th_level_and_computes_only_those
         assert sorted(tracker.pyramid(pair[0]).features) == sorted(tracker.pyramid(pair[1]).features) == computed
 
 
-def test_dis_hypothesis_moves_misplaced_points_to_a_consistent_dense_flow_and_leaves_right_ones(pair, points):
-    prev, nxt = pair
+def _misplaced(pair, points):
+    """The pair's points, their truth, those away from the reflected border, and estimates of which every
+    other one is 7 px off."""
     p = points.astype(np.float64)
     truth = p * 1.01 + (3.5, -2.0)  # the pair's warp
-    inner = (np.abs(truth - (450, 120)) < (420, 90)).all(1)  # away from the reflected border
+    inner = (np.abs(truth - (450, 120)) < (420, 90)).all(1)
     est = truth.astype(np.float32)
-    est[::2] += (6.0, -4.0)  # every other point misplaced
-    out = DeepTracker(dis_check=0.5)._dis_hypothesis(prev, nxt, p, est, (21, 21))
+    est[::2] += (6.0, -4.0)
+    return p, truth, inner, est
+
+
+def test_dis_hypothesis_moves_misplaced_points_to_a_consistent_dense_flow_and_leaves_right_ones(pair, points):
+    prev, nxt = pair
+    p, truth, inner, est = _misplaced(pair, points)
+    out = DeepTracker()._dis_hypothesis(prev, nxt, p, est, (21, 21))  # (on by default)
     err = np.abs(out - truth).max(1)
     wrong, right = np.zeros(len(p), bool), np.zeros(len(p), bool)
     wrong[::2], right[1::2] = inner[::2], inner[1::2]
     assert np.mean(err[wrong] < 0.5) > 0.95 and np.mean(err[right] < 0.1) > 0.99
     assert np.mean((out[right] == est[right]).all(1)) > 0.95  # (a right point mostly stays exactly where it was)
     assert np.array_equal(est[1::2], truth[1::2].astype(np.float32))  # the input is not modified
-    strict = DeepTracker(dis_check=0.5, dis_margin=2.0)._dis_hypothesis(prev, nxt, p, est, (21, 21))  # gains < 2
+    strict = DeepTracker(dis_margin=2.0)._dis_hypothesis(prev, nxt, p, est, (21, 21))  # gains < 2
     np.testing.assert_array_equal(strict, est)
+
+
+def test_dis_hypothesis_leaves_points_whose_patch_is_saturated(pair, points):
+    """A specular highlight stays where it is while the surface moves: no DIS move where the point's
+    patch (or DIS's) holds a sample at dis_saturation or above."""
+    prev, nxt = (np.minimum(img, 240) for img in pair)  # (the texture reaches 253 in places)
+    p, truth, inner, est = _misplaced(pair, points)
+    lit = np.zeros(len(p), bool)
+    lit[::4] = inner[::4]  # half the misplaced points get a saturated pixel 4 px from them in frame t
+    glint = prev.copy()
+    at = np.rint(p[lit] + (4, 0)).astype(int)
+    glint[at[:, 1], at[:, 0]] = 255
+    for saturation, stays in ((250, True), (256, False)):
+        out = DeepTracker(dis_saturation=saturation)._dis_hypothesis(glint, nxt, p, est, (21, 21))
+        kept = (out == est).all(1)
+        dark = np.zeros(len(p), bool)
+        dark[2::4] = inner[2::4]  # the other misplaced points, far enough from every glint to have none
+        far = np.abs(p[dark][:, None] - p[lit][None]).max(2).min(1) > 12
+        assert np.mean(kept[lit]) > 0.99 if stays else np.mean(kept[lit]) < 0.05
+        assert np.mean(kept[dark][far]) < 0.05
+    with pytest.raises(InputError, match="dis_saturation"):
+        DeepTracker(dis_saturation=257)
 
 
 def test_dis_hypothesis_keeps_status_and_score_and_skips_small_images(pair, points):
     prev, nxt = pair
-    on, off = DeepTracker(dis_check=0.5).track(prev, nxt, points), DeepTracker().track(prev, nxt, points)
+    on, off = DeepTracker().track(prev, nxt, points), DeepTracker(dis_check=0.0).track(prev, nxt, points)
     np.testing.assert_array_equal(on.found, off.found)
     np.testing.assert_array_equal(on.score, off.score)
-    thin = DeepTracker(dis_check=0.5)  # OpenCV's DIS crashes on some images under 16 px high: skipped under 32 px
+    thin = DeepTracker()  # OpenCV's DIS crashes on some images under 16 px high: skipped under 32 px
     res = thin.track(prev[100:112], nxt[100:112], points[:20] % (899, 11), max_level=0)
     assert res.points.shape == (20, 2)
 
@@ -283,10 +313,11 @@ def test_scale_search_finds_points_on_a_zoomed_image(model):
 @pytest.mark.parametrize("model", ["deeppt", "deeppt_fast"])
 def test_refinement_does_not_slide_zoomed_points_away(model):
     """Under a zoom to 0.8 the matcher places the points, and the translation-only Lucas-Kanade step can
-    slide them a few px onto a minimum it confirms both ways; the matcher's logit there vetoes it."""
+    slide them a few px onto a minimum it confirms both ways; the matcher's logit there vetoes it (the DIS
+    hypothesis, which would bring some of them back, off)."""
     img, nxt, pts, truth = _zoomed(0.8)
-    checked = DeepTracker(model).track(img, nxt, pts, max_level=3)
-    free = DeepTracker(model, refine_logit_drop=1e9).track(img, nxt, pts, max_level=3)
+    checked = DeepTracker(model, dis_check=0.0).track(img, nxt, pts, max_level=3)
+    free = DeepTracker(model, refine_logit_drop=1e9, dis_check=0.0).track(img, nxt, pts, max_level=3)
     right_checked = np.linalg.norm(checked.points - truth, axis=1) <= 3
     right_free = np.linalg.norm(free.points - truth, axis=1) <= 3
     assert right_checked.mean() >= right_free.mean() + 0.05, (right_checked.mean(), right_free.mean())
