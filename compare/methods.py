@@ -127,6 +127,12 @@ def track_klt_fb(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
 _DIS = {}
 
 
+#: DIS gets images of at least this many px a side: smaller ones are padded (reflected) at the bottom and
+#: right (OpenCV 5.1's DIS rejects images under about 9 px and crashes on some under 16 px high)
+DIS_MIN_SIDE = 32
+_REMAP_ROWS = 1 << 14  # points per cv2.remap call (its maps must stay under SHRT_MAX rows)
+
+
 def track_dis(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     """DIS dense flow (preset MEDIUM) sampled bilinearly at the points. See the module docstring."""
     pts = _check_pts(pts)
@@ -135,12 +141,16 @@ def track_dis(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
         _DIS["medium"] = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     dis = _DIS["medium"]
     t0 = time.perf_counter()
+    pad_y, pad_x = max(0, DIS_MIN_SIDE - g0.shape[0]), max(0, DIS_MIN_SIDE - g0.shape[1])
+    if pad_y or pad_x:
+        g0, g1 = (cv2.copyMakeBorder(g, 0, pad_y, 0, pad_x, cv2.BORDER_REFLECT_101) for g in (g0, g1))
     flow = dis.calc(g0, g1, None)
     p = pts.reshape(-1, 2)
-    uv = cv2.remap(flow, p[:, 0].reshape(-1, 1), p[:, 1].reshape(-1, 1), cv2.INTER_LINEAR,
-                   borderMode=cv2.BORDER_REPLICATE).reshape(-1, 2)
+    uv = np.concatenate([np.zeros((0, 2), np.float32)] + [
+        cv2.remap(flow, q[:, :1], q[:, 1:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 2)
+        for q in np.array_split(p, max(1, -(-len(p) // _REMAP_ROWS))) if len(q)])
     dt = time.perf_counter() - t0
-    return (p + uv).astype(np.float32), _inside(p, g0.shape), dt
+    return (p + uv).astype(np.float32), _inside(p, prev.shape[:2]), dt
 
 
 def _import_deep():

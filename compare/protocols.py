@@ -202,6 +202,8 @@ def pad_to(img: np.ndarray, shape) -> np.ndarray:
 
 
 def _run_methods(run: PairRun, g1: np.ndarray, g2: np.ndarray, methods: Dict[str, Method]) -> PairRun:
+    if len(run.p0) == 0:  # nothing to track (the caller skips the pair): cv2's trackers reject empty input
+        return run
     pts = run.p0.reshape(-1, 1, 2).astype(np.float32)
     for name, fn in methods.items():
         try:

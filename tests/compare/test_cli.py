@@ -130,6 +130,40 @@ def test_a_method_failing_mid_run_is_left_out(tmp_path, chairs_root, capsys, mon
     assert "boom" in json.loads((out / "run.json").read_text())["failed"]["dis"]
 
 
+def test_a_pair_without_valid_ground_truth_leaves_every_method_in(tmp_path, capsys):
+    """cv2's trackers reject an empty point set: a pair with no valid point is skipped before any method
+    runs, so no method is taken for failed on the pairs after it."""
+    from compare.datasets.io import read_kitti_flow, write_kitti_flow
+    from .helpers import write_kitti_fixture
+    root = write_kitti_fixture(tmp_path / "kitti", n=2)
+    gt = root / "training" / "flow_occ" / "000000_10.png"
+    flow, valid = read_kitti_flow(gt)
+    write_kitti_flow(gt, flow, np.zeros_like(valid))
+    out = tmp_path / "res"
+    assert main(["--kitti", str(root), "--methods", "klt,klt_fb,dis", "--points", "30", "--out", str(out),
+                 "--no-progress"]) == 0
+    assert "no point with valid ground truth" in capsys.readouterr().err
+    assert list(_results(out)["kitti2015_occ"]["all"]) == ["klt", "klt_fb", "dis"]
+    assert "failed" not in json.loads((out / "run.json").read_text()) or \
+        not json.loads((out / "run.json").read_text())["failed"]
+
+
+@pytest.mark.parametrize("shape", [(12, 200), (5, 5), (240, 320)])
+def test_dis_takes_small_images_many_points_and_none(shape):
+    """OpenCV's DIS crashes on some images under 16 px high: smaller images are padded; cv2.remap's maps
+    stay under SHRT_MAX rows however many the points."""
+    from .helpers import shifted, textured
+    a = cv2.cvtColor(textured(3, 240, 320), cv2.COLOR_BGR2GRAY)[:shape[0], :shape[1]].copy()
+    b = shifted(a, 2.0, 0.0)
+    for n in (0, 7, 40000):
+        pts = np.random.default_rng(n).uniform((2, 0), (shape[1] - 3, shape[0] - 1), (n, 1, 2)).astype(np.float32)
+        p, status, _ = methods_mod.track_dis(a, b, pts)
+        assert p.shape == (n, 2) and p.dtype == np.float32 and status.shape == (n,) and status.all()
+        assert np.isfinite(p).all()
+        if n and min(shape) >= 12:
+            assert abs(np.median(p[:, 0] - pts[:, 0, 0]) - 2.0) < 0.3
+
+
 def _deep_importable() -> bool:
     try:
         from cvdeeppt import calcOpticalFlowDeep  # noqa: F401
