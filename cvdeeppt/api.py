@@ -218,8 +218,10 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         Output buffers ``(N, 1)`` uint8 / float32, written when given with that shape and dtype.
     winSize : (int, int)
         Both sides in [3, 1024]. Window of the final Lucas-Kanade refinement (seeded by the deep
-        estimate, kept only where it moves the point at most 6 px and tracks back to within 1 px of
-        where it started). The deep search window is fixed: +-18 px per pyramid level.
+        estimate, kept only where it moves the point at most 24 px and tracks back to within 0.75 px
+        of where it started: the tracker's ``refine_max_shift`` and ``refine_fb``), and of the patch
+        correlation of the DIS hypothesis (below). The deep search window is fixed: +-18 px per
+        pyramid level.
     maxLevel : int
         Pyramid levels above the image, as in cv2 (0 = none; any int up to ``2**31 - 1``); level L
         searches +-18 px at scale ``2**-L``, so 3 levels reach about +-144 px. Reduced while a level
@@ -251,7 +253,10 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         ``trust_threshold``) is placed by the median motion of its 8 nearest found points where those
         agree within 4 px, refined by Lucas-Kanade where that agrees (the tracker's ``fallback``): a
         best guess, still with status 0. (A region's match with frame t resized, and a point the
-        ``weak_check`` withdrew, stay where they went.)
+        ``weak_check`` withdrew, stay where they went.) Last, a point moves to where OpenCV's DIS dense
+        flow takes it where that flow is consistent both ways within 0.5 px and the point's ``winSize``
+        patch correlates better there by 0.05 (NCC), unless either patch holds a pixel of 250 or more
+        (the tracker's ``dis_check``, ``dis_margin``, ``dis_saturation``); its status and err stay.
     status : ndarray
         ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
         window, its tracking score at least 0.5 (the tracker's ``score_threshold``), its patch textured

@@ -66,10 +66,10 @@ def _acc(results, name):
 
 @_xfail({
     ("deep", "sintel_final"):
-        "measured deep 75.6/86.9 % (bf16, emulated on an AVX2 CPU), 75.5/86.9 % (mixed) vs KLT-FB 66.7/80.9 % "
+        "measured deep 76.4/88.7 % (bf16, emulated on an AVX2 CPU), 76.3/88.6 % (mixed) vs KLT-FB 66.7/80.9 % "
         "at 1/3 px, target KLT-FB + 10",
     ("deep_fast", "sintel_final"):
-        "measured deep_fast 76.2/87.6 % (bf16, emulated on an AVX2 CPU), 76.1/87.5 % (mixed) vs KLT-FB "
+        "measured deep_fast 76.5/89.1 % (bf16, emulated on an AVX2 CPU), 76.4/89.0 % (mixed) vs KLT-FB "
         "66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, method, name):
