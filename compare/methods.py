@@ -124,8 +124,6 @@ def track_klt_fb(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     return p1.reshape(-1, 2), status, dt
 
 
-_DIS = {}
-
 
 #: DIS gets images of at least this many px a side: smaller ones are padded (reflected) at the bottom and
 #: right (OpenCV 5.1's DIS rejects images under about 9 px and crashes on some under 16 px high)
@@ -137,10 +135,10 @@ def track_dis(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     """DIS dense flow (preset MEDIUM) sampled bilinearly at the points. See the module docstring."""
     pts = _check_pts(pts)
     g0, g1 = to_gray(prev), to_gray(next)
-    if "medium" not in _DIS:
-        _DIS["medium"] = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    dis = _DIS["medium"]
     t0 = time.perf_counter()
+    # a fresh object per call: on an image too small for its scales, cv2's DIS lowers its own finest scale
+    # for good, so a kept one would track every later pair otherwise
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     pad_y, pad_x = max(0, DIS_MIN_SIDE - g0.shape[0]), max(0, DIS_MIN_SIDE - g0.shape[1])
     if pad_y or pad_x:
         g0, g1 = (cv2.copyMakeBorder(g, 0, pad_y, 0, pad_x, cv2.BORDER_REFLECT_101) for g in (g0, g1))

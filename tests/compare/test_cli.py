@@ -164,6 +164,18 @@ def test_dis_takes_small_images_many_points_and_none(shape):
             assert abs(np.median(p[:, 0] - pts[:, 0, 0]) - 2.0) < 0.3
 
 
+def test_dis_on_a_small_image_does_not_change_later_calls():
+    """cv2's DIS lowers its own finest scale for good on an image too small for it: each call has its own."""
+    from .helpers import shifted, textured
+    a = cv2.cvtColor(textured(4, 240, 320), cv2.COLOR_BGR2GRAY)
+    b = shifted(a, 3.3, -1.2)
+    pts = np.random.default_rng(0).uniform((0, 0), (319, 239), (300, 1, 2)).astype(np.float32)
+    before, _, _ = methods_mod.track_dis(a, b, pts)
+    methods_mod.track_dis(a[:5, :5].copy(), b[:5, :5].copy(), pts[:3] % 4)
+    after, _, _ = methods_mod.track_dis(a, b, pts)
+    np.testing.assert_array_equal(before, after)
+
+
 def _deep_importable() -> bool:
     try:
         from cvdeeppt import calcOpticalFlowDeep  # noqa: F401
