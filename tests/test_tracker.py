@@ -204,7 +204,7 @@ def test_coarse_to_fine_visits_every_level_step_th_level_and_computes_only_those
 
 def _misplaced(pair, points):
     """The pair's points, their truth, those away from the reflected border, and estimates of which every
-    other one is 7 px off."""
+    other one is (6, -4) px off."""
     p = points.astype(np.float64)
     truth = p * 1.01 + (3.5, -2.0)  # the pair's warp
     inner = (np.abs(truth - (450, 120)) < (420, 90)).all(1)
@@ -229,7 +229,7 @@ def test_dis_hypothesis_moves_misplaced_points_to_a_consistent_dense_flow_and_le
 
 def test_dis_hypothesis_leaves_points_whose_patch_is_saturated(pair, points):
     """A specular highlight stays where it is while the surface moves: no DIS move where the point's
-    patch (or DIS's) holds a sample at dis_saturation or above."""
+    patch (or DIS's) holds a pixel at dis_saturation or above."""
     prev, nxt = (np.minimum(img, 240) for img in pair)  # (the texture reaches 253 in places)
     p, truth, inner, est = _misplaced(pair, points)
     lit = np.zeros(len(p), bool)
@@ -237,12 +237,12 @@ def test_dis_hypothesis_leaves_points_whose_patch_is_saturated(pair, points):
     glint = prev.copy()
     at = np.rint(p[lit] + (4, 0)).astype(int)
     glint[at[:, 1], at[:, 0]] = 255
+    dark = np.zeros(len(p), bool)
+    dark[2::4] = inner[2::4]  # the other misplaced points, far enough from every glint to have none
+    far = np.abs(p[dark][:, None] - p[lit][None]).max(2).min(1) > 12
     for saturation, stays in ((250, True), (256, False)):
         out = DeepTracker(dis_saturation=saturation)._dis_hypothesis(glint, nxt, p, est, (21, 21))
         kept = (out == est).all(1)
-        dark = np.zeros(len(p), bool)
-        dark[2::4] = inner[2::4]  # the other misplaced points, far enough from every glint to have none
-        far = np.abs(p[dark][:, None] - p[lit][None]).max(2).min(1) > 12
         assert np.mean(kept[lit]) > 0.99 if stays else np.mean(kept[lit]) < 0.05
         assert np.mean(kept[dark][far]) < 0.05
     with pytest.raises(InputError, match="dis_saturation"):
