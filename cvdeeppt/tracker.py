@@ -215,8 +215,8 @@ def _capped(criteria, iterations: int, epsilon: float) -> tuple:
     return cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, min(int(count), iterations), max(float(eps), epsilon)
 
 
-# the DIS hypothesis runs on images with both sides at least this (OpenCV 5.1's DIS rejects images under
-# about 9 px and crashes on some under 16 px high) and under cv2.remap's SHRT_MAX
+# the DIS hypothesis gets images with both sides at least this: smaller ones are padded (reflected) at the
+# bottom and right (OpenCV 5.1's DIS rejects images under about 9 px and crashes on some under 16 px high)
 _DIS_MIN_SIDE = 32
 # rows per cv2.remap call (its maps must stay under SHRT_MAX rows and columns)
 _REMAP_ROWS = 1 << 14
@@ -913,13 +913,18 @@ class DeepTracker:
         """``est`` (n, 2), with each point moved to where DIS's dense flow takes it where that flow is
         consistent both ways (``dis_check``) and the point's ``win_size`` patch correlates better there
         (by ``dis_margin``) than at ``est``, where neither patch holds a pixel at ``dis_saturation`` or
-        above. Status is the caller's: it is not changed. ``est`` as it was on images DIS or cv2.remap
-        cannot take (:data:`_DIS_MIN_SIDE`, SHRT_MAX)."""
+        above. Status is the caller's: it is not changed. Images with a side under :data:`_DIS_MIN_SIDE`
+        are padded for DIS; ``est`` as it was on images cv2.remap cannot take (a side of SHRT_MAX or more)."""
         h, w = prev_gray.shape
-        if min(h, w) < _DIS_MIN_SIDE or max(h, w) >= np.iinfo(np.int16).max:
+        if max(h, w) >= np.iinfo(np.int16).max:
             return est
+        pad_y, pad_x = max(0, _DIS_MIN_SIDE - h), max(0, _DIS_MIN_SIDE - w)
+        img0, img1 = (cv2.copyMakeBorder(g, 0, pad_y, 0, pad_x, cv2.BORDER_REFLECT_101) if pad_y or pad_x else g
+                      for g in (prev_gray, next_gray))
+        # (a fresh object per call: on an image too small for its scales, cv2's DIS lowers its own finest
+        # scale for good)
         dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-        forward, backward = dis.calc(prev_gray, next_gray, None), dis.calc(next_gray, prev_gray, None)
+        forward, backward = dis.calc(img0, img1, None), dis.calc(img1, img0, None)
         f = _sample(forward, p)
         q = p + f
         consistent = np.abs(f + _sample(backward, q)).max(1) < self.options["dis_check"]

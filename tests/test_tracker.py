@@ -249,14 +249,22 @@ def test_dis_hypothesis_leaves_points_whose_patch_is_saturated(pair, points):
         DeepTracker(dis_saturation=257)
 
 
-def test_dis_hypothesis_keeps_status_and_score_and_skips_small_images(pair, points):
+def test_dis_hypothesis_keeps_status_and_score_and_pads_small_images(pair, points):
     prev, nxt = pair
     on, off = DeepTracker().track(prev, nxt, points), DeepTracker(dis_check=0.0).track(prev, nxt, points)
     np.testing.assert_array_equal(on.found, off.found)
     np.testing.assert_array_equal(on.score, off.score)
-    thin = DeepTracker()  # OpenCV's DIS crashes on some images under 16 px high: skipped under 32 px
-    res = thin.track(prev[100:112], nxt[100:112], points[:20] % (899, 11), max_level=0)
+    # OpenCV's DIS rejects images under about 9 px and crashes on some under 16 px high: padded to 32 px
+    res = DeepTracker().track(prev[100:112], nxt[100:112], points[:20] % (899, 11), max_level=0)
     assert res.points.shape == (20, 2)
+    for rows in (16, 24):  # and it still moves misplaced points there (the frames' rows 100 on)
+        p = np.stack([np.linspace(20, 860, 100), np.full(100, rows / 2)], 1)
+        truth = (p + (0, 100)) * 1.01 + (3.5, -2.0) - (0, 100)  # the pair's warp, in the strip
+        est = truth.copy()
+        est[::2] += (6.0, -4.0)
+        out = DeepTracker()._dis_hypothesis(prev[100:100 + rows], nxt[100:100 + rows], p, est, (21, 21))
+        err = np.abs(out - truth).max(1)
+        assert np.mean(err[::2] < 0.5) > 0.9 and np.mean(err[1::2] < 0.1) > 0.99
 
 
 def test_backward_pass_searches_no_initial_window(pair, points, monkeypatch):
