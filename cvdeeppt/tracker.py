@@ -78,6 +78,9 @@ DEFAULTS = {
                               # with the point's by at least dis_margin more than at the tracker's result;
                               # its status stays (0: off)
     "dis_margin": 0.05,       # ... (NCC difference, in [-1, 1] units)
+    "dis_agree": 1.0,         # > 0: ... or, whatever the NCC, where DIS's motion is nearer the median motion of
+                              # the point's `neighbours` nearest found points than the tracker's is, by more
+                              # than this (px, larger coordinate; 0: off)
     "dis_saturation": 250,    # ... and only where neither patch (the point's, DIS's) holds a pixel at or above
                               # this grey level: a specular highlight stays put while the surface under it
                               # moves, and draws both DIS and the correlation to it (256: no such check)
@@ -906,14 +909,15 @@ class DeepTracker:
             out[idx] = self._fallback(prev_gray, next_gray, p, out[idx], found[idx], score[idx], win_size,
                                       criteria, min_eig_threshold, keep=(voted & inside) | doubted)
         if fb and self.options["dis_check"] > 0:
-            out[idx] = self._dis_hypothesis(prev_gray, next_gray, p, out[idx], win_size)
+            out[idx] = self._dis_hypothesis(prev_gray, next_gray, p, out[idx], win_size, found[idx])
         return TrackResult(out, found, score, min_eig)
 
-    def _dis_hypothesis(self, prev_gray, next_gray, p, est, win_size) -> np.ndarray:
+    def _dis_hypothesis(self, prev_gray, next_gray, p, est, win_size, found=None) -> np.ndarray:
         """``est`` (n, 2), with each point moved to where DIS's dense flow takes it where that flow is
         consistent both ways (``dis_check``) and the point's ``win_size`` patch correlates better there
-        (by ``dis_margin``) than at ``est``, where neither patch holds a pixel at ``dis_saturation`` or
-        above. Status is the caller's: it is not changed. Images with a side under :data:`_DIS_MIN_SIDE`
+        (by ``dis_margin``) than at ``est``, or DIS's motion is nearer the median motion of the point's
+        nearest ``found`` points (bool per point; None: no such test) by more than ``dis_agree``, where
+        neither patch holds a pixel at ``dis_saturation`` or above. Status is the caller's: it is not changed. Images with a side under :data:`_DIS_MIN_SIDE`
         are padded for DIS; ``est`` as it was on images cv2.remap cannot take (a side of SHRT_MAX or more)."""
         h, w = prev_gray.shape
         if max(h, w) >= np.iinfo(np.int16).max:
@@ -934,13 +938,19 @@ class DeepTracker:
         lit = self.options["dis_saturation"]
         if lit <= 255:
             sel = sel[~_holds(prev_gray >= lit, p[sel], win_size) & ~_holds(next_gray >= lit, q[sel], win_size)]
+        agree = np.zeros(len(sel), bool)
+        if found is not None and self.options["dis_agree"] > 0 and self.options["neighbours"] > 0 and len(sel):
+            # the neighbours' motion: where DIS is nearer it, the surface's smoothness backs DIS
+            nbr = self._neighbour_flow(p, est - p, found, at=sel)
+            off_est, off_dis = np.abs(est[sel] - p[sel] - nbr).max(1), np.abs(q[sel] - p[sel] - nbr).max(1)
+            agree = off_est - off_dis > self.options["dis_agree"]
         img0, img1 = prev_gray.astype(np.float32), next_gray.astype(np.float32)
         step = max(1, (1 << 22) // (win_size[0] * win_size[1]))  # points per block: 16 MB per patch array
         for a in range(0, len(sel), step):
             s = sel[a:a + step]
             query = _patches(img0, p[s], win_size)
             gain = _ncc(query, _patches(img1, q[s], win_size)) - _ncc(query, _patches(img1, est[s], win_size))
-            moved = s[gain >= self.options["dis_margin"]]
+            moved = s[(gain >= self.options["dis_margin"]) | agree[a:a + step]]
             est[moved] = q[moved].astype(est.dtype)
         return est
 

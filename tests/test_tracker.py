@@ -225,6 +225,15 @@ def test_dis_hypothesis_moves_misplaced_points_to_a_consistent_dense_flow_and_le
     assert np.array_equal(est[1::2], truth[1::2].astype(np.float32))  # the input is not modified
     strict = DeepTracker(dis_margin=2.0)._dis_hypothesis(prev, nxt, p, est, (21, 21))  # gains < 2
     np.testing.assert_array_equal(strict, est)
+    # whatever the NCC, DIS's motion wins where it is nearer the found neighbours' motion (by dis_agree)
+    found = np.zeros(len(p), bool)
+    found[1::2] = True  # the right points
+    smooth = DeepTracker(dis_margin=2.0)._dis_hypothesis(prev, nxt, p, est, (21, 21), found)
+    err = np.abs(smooth - truth).max(1)
+    assert np.mean(err[wrong] < 0.5) > 0.95 and np.mean((smooth[right] == est[right]).all(1)) > 0.95
+    for off in ({"dis_agree": 0.0}, {"neighbours": 0}, {"dis_agree": 7.0}):  # (the misplaced are 6 px off)
+        np.testing.assert_array_equal(DeepTracker(dis_margin=2.0, **off)._dis_hypothesis(
+            prev, nxt, p, est, (21, 21), found), est)
 
 
 def test_dis_hypothesis_leaves_points_whose_patch_is_saturated(pair, points):
