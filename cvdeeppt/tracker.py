@@ -917,8 +917,9 @@ class DeepTracker:
         consistent both ways (``dis_check``) and the point's ``win_size`` patch correlates better there
         (by ``dis_margin``) than at ``est``, or DIS's motion is nearer the median motion of the point's
         nearest ``found`` points (bool per point; None: no such test) by more than ``dis_agree``, where
-        neither patch holds a pixel at ``dis_saturation`` or above. Status is the caller's: it is not changed. Images with a side under :data:`_DIS_MIN_SIDE`
-        are padded for DIS; ``est`` as it was on images cv2.remap cannot take (a side of SHRT_MAX or more)."""
+        neither patch holds a pixel at ``dis_saturation`` or above. Status is the caller's: it is not
+        changed. Images with a side under :data:`_DIS_MIN_SIDE` are padded for DIS; ``est`` as it was on
+        images cv2.remap cannot take (a side of SHRT_MAX or more)."""
         h, w = prev_gray.shape
         if max(h, w) >= np.iinfo(np.int16).max:
             return est
