@@ -66,11 +66,11 @@ def _acc(results, name):
 
 @_xfail({
     ("deep", "sintel_final"):
-        "measured deep 76.4/88.7 % (bf16, emulated on an AVX2 CPU), 76.3/88.6 % (mixed) vs KLT-FB 66.7/80.9 % "
+        "measured deep 76.6/89.0 % (bf16, emulated on an AVX2 CPU), 76.5/89.1 % (mixed) vs KLT-FB 66.7/80.9 % "
         "at 1/3 px, target KLT-FB + 10",
     ("deep_fast", "sintel_final"):
-        "measured deep_fast 76.5/89.1 % (bf16, emulated on an AVX2 CPU), 76.4/89.0 % (mixed) vs KLT-FB "
-        "66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+        "measured deep_fast 76.7/89.5 % (bf16, emulated on an AVX2 CPU), 76.7/89.3 % (mixed; 1576 of 2055 "
+        "points at 1 px, the bar 1577) vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, method, name):
     a = _acc(results, name)
