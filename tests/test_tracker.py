@@ -158,7 +158,8 @@ def test_neighbours_find_points_beyond_their_own_reach(budget):
 
 def test_fallback_places_untrackable_points_by_their_found_neighbours():
     """Points on a blank patch cannot be matched (status 0); the fallback gives them the motion of the
-    textured points around it, and changes nothing else."""
+    textured points around it, and changes nothing else (the DIS hypothesis off, which places them too:
+    checked last)."""
     img = textured_image(240, 320)
     img[80:160, 110:210] = 128
     shift = np.float32([6.3, -4.6])
@@ -168,14 +169,20 @@ def test_fallback_places_untrackable_points_by_their_found_neighbours():
     blank = rng.uniform((130, 100), (190, 140), (20, 2)).astype(np.float32)
     around = np.concatenate([rng.uniform((40, 30), (280, 70), (60, 2)), rng.uniform((40, 170), (280, 210), (60, 2))])
     pts = np.concatenate([blank, around.astype(np.float32)])
-    on, off = DeepTracker(), DeepTracker(fallback=False)
+    on, off = DeepTracker(dis_check=0.0), DeepTracker(fallback=False, dis_check=0.0)
     r_on, r_off = on.track(img, nxt, pts, max_level=2), off.track(img, nxt, pts, max_level=2)
     err_on = np.abs(r_on.points[:20] - (blank + shift)).max(1)
     err_off = np.abs(r_off.points[:20] - (blank + shift)).max(1)
     assert not r_on.found[:20].any() and r_on.found[20:].mean() > 0.9
     assert np.quantile(err_on, 0.9) < 0.1 and np.median(err_off) > 1.0, (err_on, err_off)
+    # without the fallback, the DIS hypothesis places them: a flat patch correlates alike everywhere (NCC
+    # 0), so it is dis_agree that moves them, DIS's motion being that of the found points around
+    for agree, placed in ((1.0, True), (0.0, False)):
+        r_dis = DeepTracker(fallback=False, dis_agree=agree).track(img, nxt, pts, max_level=2)
+        err_dis = np.abs(r_dis.points[:20] - (blank + shift)).max(1)
+        assert np.quantile(err_dis, 0.9) < 0.3 if placed else np.median(err_dis) > 1.0, err_dis
     # neighbours that disagree (spread above fallback_spread, no affine fit) place nobody
-    strict = DeepTracker(fallback_spread=0.0, fallback_affine=0.0)
+    strict = DeepTracker(fallback_spread=0.0, fallback_affine=0.0, dis_check=0.0)
     flow, spread = strict._neighbour_flow(pts.astype(np.float64), (r_on.points - pts).astype(np.float64),
                                           r_on.found, with_spread=True)
     r_strict = strict.track(img, nxt, pts, max_level=2)
@@ -312,9 +319,11 @@ def _zoomed(factor, h=240, w=320):
 def test_scale_search_finds_points_on_a_zoomed_image(model):
     """Frame t + 1 is frame t shrunk to 0.7: the plain search loses many points; searching the
     low-score ones with frame t resized (``scales``) finds more of them, and leaves the others alone.
-    (The fallback's affine fit, which places many of the points the plain search loses, is off in both.)"""
+    (The fallback's affine fit and the DIS hypothesis, which place many of the points the plain search
+    loses, are off in both.)"""
     img, nxt, pts, truth = _zoomed(0.7)
-    on, off = DeepTracker(model, fallback_affine=0.0), DeepTracker(model, scales=(), fallback_affine=0.0)
+    on = DeepTracker(model, fallback_affine=0.0, dis_check=0.0)
+    off = DeepTracker(model, scales=(), fallback_affine=0.0, dis_check=0.0)
     r_on, r_off = on.track(img, nxt, pts, max_level=3), off.track(img, nxt, pts, max_level=3)
     right_on = np.linalg.norm(r_on.points - truth, axis=1) <= 3
     right_off = np.linalg.norm(r_off.points - truth, axis=1) <= 3
@@ -502,13 +511,14 @@ def test_fallback_fits_an_affine_motion_where_the_surface_zooms():
     """A blank patch in a pair zoomed by 1.12, with the median motion off (``fallback_spread=0``): the
     found points around it fit an affine motion, which places the blank points; found and trusted
     points are the same without it (``fallback_affine=0``: the blank points stay where their own match
-    went)."""
+    went). The DIS hypothesis, which places them too, is off in both."""
     img = textured_image(240, 320)
     img[80:160, 110:210] = 128
     nxt, m = _zoomed_112(img)
     pts = _hole_and_ring(5)
     truth = pts @ m[:, :2].T + m[:, 2]
-    on, off = DeepTracker(fallback_spread=0.0), DeepTracker(fallback_spread=0.0, fallback_affine=0.0)
+    on = DeepTracker(fallback_spread=0.0, dis_check=0.0)
+    off = DeepTracker(fallback_spread=0.0, fallback_affine=0.0, dis_check=0.0)
     r_on, r_off = on.track(img, nxt, pts, max_level=2), off.track(img, nxt, pts, max_level=2)
     err_on = np.abs(r_on.points[:20] - truth[:20]).max(1)
     err_off = np.abs(r_off.points[:20] - truth[:20]).max(1)

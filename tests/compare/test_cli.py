@@ -250,7 +250,18 @@ def test_deep_ablations_differ_from_deep_only_where_they_should():
     own, st_own, _ = get_method("deep_own")(img, nxt, pts)
     np.testing.assert_array_equal(st_own, st)
     np.testing.assert_array_equal(own[st], ref[st])
-    assert (np.abs(own - ref).max(1) > 0.5).any()  # the fallback moved some status-0 points
+    # the fallback moved some status-0 points (seen with the DIS hypothesis off: it places the blank
+    # patch's points without the fallback too)
+    from compare.methods import set_deep_options
+
+    set_deep_options({"dis_check": 0.0})
+    try:
+        ref, st, _ = get_method("deep")(img, nxt, pts)
+        own, st_own, _ = get_method("deep_own")(img, nxt, pts)
+    finally:
+        set_deep_options(None)
+    np.testing.assert_array_equal(st_own, st)
+    assert (np.abs(own - ref).max(1) > 0.5).any()
 
 
 @needs_deep
