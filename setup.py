@@ -29,7 +29,7 @@ setup(
     license="MIT",
     python_requires=">=3.9",
     packages=find_packages(include=["cvdeeppt", "cvdeeppt.*", "compare", "compare.*"]),
-    package_data={"cvdeeppt": ["weights/*.pt", "weights/MODEL_CARD*.md"]},
+    package_data={"cvdeeppt": ["weights/*.pt", "weights/*.json", "weights/MODEL_CARD*.md"]},
     include_package_data=True,
     install_requires=["numpy>=1.22", "torch>=2.0,<3", "kornia>=0.7", "tqdm>=4.60"] + _opencv_requirement(),
     extras_require={

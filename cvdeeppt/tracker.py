@@ -17,6 +17,7 @@ import torch
 
 from . import _opencv
 from .model import RADIUS, RECEPTIVE_FIELD, WINDOW, DeepPT, normalize, subpixel_peak
+from .selector import DisSelector, load_selector
 from .weights import load_pretrained
 
 __all__ = ["DEFAULTS", "MODEL_DEFAULTS", "DeepTracker", "TrackResult"]
@@ -84,6 +85,11 @@ DEFAULTS = {
     "dis_saturation": 250,    # ... and only where neither patch (the point's, DIS's) holds a pixel at or above
                               # this grey level: a specular highlight stays put while the surface under it
                               # moves, and draws both DIS and the correlation to it (256: no such check)
+    "dis_select": 0.7,        # > 0: where the packaged model has a learned selector (cvdeeppt.selector), it
+                              # decides instead of dis_check's backward test, dis_margin and dis_agree: a point
+                              # inside both patches' saturation check moves to DIS's position where the
+                              # selector's probability that DIS is nearer the truth exceeds this (0, or a model
+                              # without one: those rules; dis_check 0 still turns the DIS hypothesis off)
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
@@ -284,7 +290,8 @@ _MAXIMA = {"scale_votes": 256,  # options with an upper bound (memory: a row of 
            "match_tile": 1024,  # a tile's product: its points times its region;
            "lazy_tile": 4096,   # a tile's tower input;
            "lazy_share": 1.0,   # a share;
-           "dis_saturation": 256}  # a grey level, 256: no pixel is saturated)
+           "dis_saturation": 256,  # a grey level, 256: no pixel is saturated;
+           "dis_select": 1.0}  # a probability)
 # the fallback's affine fit: the ridge on its linear part (px^2; among 0.3 to 300 on the shared pairs, 1 to 3
 # equal and best) and the largest gradient of the motion it believes (px per px; a steeper fit comes from
 # nearly collinear neighbours, not from a surface; 0.5 cost 0.2 point on Sintel, 1 nothing)
@@ -472,6 +479,8 @@ class DeepTracker:
         self.options["scales"] = tuple(float(f) for f in self.options["scales"])  # the caller's list stays theirs
         self.device = _resolve_device(device)
         net = load_pretrained(model) if isinstance(model, str) else model
+        # the packaged model's learned deep-vs-DIS choice (dis_select), None for a model instance
+        self.selector: DisSelector | None = load_selector(model) if isinstance(model, str) else None
         net = net.eval()
         self.net: DeepPT = net.to(self.device)
         # the tower's and the matching's dtype, and the kept feature maps' (half the memory in "mixed")
@@ -909,20 +918,48 @@ class DeepTracker:
             out[idx] = self._fallback(prev_gray, next_gray, p, out[idx], found[idx], score[idx], win_size,
                                       criteria, min_eig_threshold, keep=(voted & inside) | doubted)
         if fb and self.options["dis_check"] > 0:
-            out[idx] = self._dis_hypothesis(prev_gray, next_gray, p, out[idx], win_size, found[idx])
+            out[idx] = self._dis_hypothesis(prev_gray, next_gray, p, out[idx], win_size, found[idx], score[idx])
         return TrackResult(out, found, score, min_eig)
 
-    def _dis_hypothesis(self, prev_gray, next_gray, p, est, win_size, found=None) -> np.ndarray:
-        """``est`` (n, 2), with each point moved to where DIS's dense flow takes it where that flow is
-        consistent both ways (``dis_check``) and the point's ``win_size`` patch correlates better there
-        (by ``dis_margin``) than at ``est``, or DIS's motion is nearer the median motion of the point's
-        nearest ``found`` points (bool per point; None: no such test) by more than ``dis_agree``, where
-        neither patch holds a pixel at ``dis_saturation`` or above. Status is the caller's: it is not
-        changed. Images with a side under :data:`_DIS_MIN_SIDE` are padded for DIS; ``est`` as it was on
-        images cv2.remap cannot take (a side of SHRT_MAX or more)."""
+    def _dis_hypothesis(self, prev_gray, next_gray, p, est, win_size, found=None, score=None) -> np.ndarray:
+        """``est`` (n, 2), with each point moved to DIS's dense-flow position where neither patch (the
+        point's, DIS's) holds a pixel at ``dis_saturation`` or above and, with the model's learned selector
+        (``dis_select``; ``found`` and ``score`` per point given), its probability that DIS is nearer the
+        truth exceeds ``dis_select``; else where that flow is consistent both ways (``dis_check``) and the
+        point's ``win_size`` patch correlates better there (by ``dis_margin``) than at ``est``, or DIS's
+        motion is nearer the median motion of the point's nearest ``found`` points (bool per point; None:
+        no such test) by more than ``dis_agree``. Status is the caller's: it is not changed. Images with a
+        side under :data:`_DIS_MIN_SIDE` are padded for DIS; ``est`` as it was on images cv2.remap cannot
+        take (a side of SHRT_MAX or more)."""
+        cand = self._dis_candidates(prev_gray, next_gray, p, est, win_size)
+        if cand is None:
+            return est
+        q, back, sel = cand
+        est = est.copy()
+        if self.selector is not None and self.options["dis_select"] > 0 and found is not None and score is not None:
+            X = self._dis_features(prev_gray, next_gray, p, est, q, back, found, score, win_size, sel)
+            moved = sel[self.selector.probability(X) > self.options["dis_select"]]
+            est[moved] = q[moved].astype(est.dtype)
+            return est
+        sel = sel[back[sel] < self.options["dis_check"]]
+        agree = np.zeros(len(sel), bool)
+        if found is not None and self.options["dis_agree"] > 0 and self.options["neighbours"] > 0 and len(sel):
+            # the neighbours' motion: where DIS is nearer it, the surface's smoothness backs DIS
+            nbr = self._neighbour_flow(p, est - p, found, at=sel)
+            off_est, off_dis = np.abs(est[sel] - p[sel] - nbr).max(1), np.abs(q[sel] - p[sel] - nbr).max(1)
+            agree = off_est - off_dis > self.options["dis_agree"]
+        gain = self._ncc_gain(prev_gray, next_gray, p, est, q, sel, win_size)[0]
+        moved = sel[(gain >= self.options["dis_margin"]) | agree]
+        est[moved] = q[moved].astype(est.dtype)
+        return est
+
+    def _dis_candidates(self, prev_gray, next_gray, p, est, win_size):
+        """DIS's (preset MEDIUM, both ways) position ``q`` (n, 2) of each point, its backward error ``(n,)``
+        (px, larger coordinate) and the indices of the points it may move: ``q`` in the image, ``est``
+        finite, neither patch saturated (``dis_saturation``). None on images cv2.remap cannot take."""
         h, w = prev_gray.shape
         if max(h, w) >= np.iinfo(np.int16).max:
-            return est
+            return None
         pad_y, pad_x = max(0, _DIS_MIN_SIDE - h), max(0, _DIS_MIN_SIDE - w)
         img0, img1 = (cv2.copyMakeBorder(g, 0, pad_y, 0, pad_x, cv2.BORDER_REFLECT_101) if pad_y or pad_x else g
                       for g in (prev_gray, next_gray))
@@ -932,28 +969,46 @@ class DeepTracker:
         forward, backward = dis.calc(img0, img1, None), dis.calc(img1, img0, None)
         f = _sample(forward, p)
         q = p + f
-        consistent = np.abs(f + _sample(backward, q)).max(1) < self.options["dis_check"]
-        consistent &= (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
-        sel = np.flatnonzero(consistent & np.isfinite(est).all(1))
-        est = est.copy()
+        back = np.abs(f + _sample(backward, q)).max(1)
+        ok = (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1) & np.isfinite(est).all(1)
+        sel = np.flatnonzero(ok)
         lit = self.options["dis_saturation"]
         if lit <= 255:
             sel = sel[~_holds(prev_gray >= lit, p[sel], win_size) & ~_holds(next_gray >= lit, q[sel], win_size)]
-        agree = np.zeros(len(sel), bool)
-        if found is not None and self.options["dis_agree"] > 0 and self.options["neighbours"] > 0 and len(sel):
-            # the neighbours' motion: where DIS is nearer it, the surface's smoothness backs DIS
-            nbr = self._neighbour_flow(p, est - p, found, at=sel)
-            off_est, off_dis = np.abs(est[sel] - p[sel] - nbr).max(1), np.abs(q[sel] - p[sel] - nbr).max(1)
-            agree = off_est - off_dis > self.options["dis_agree"]
+        return q, back, sel
+
+    @staticmethod
+    def _ncc_gain(prev_gray, next_gray, p, est, q, sel, win_size):
+        """For the points ``sel``: the NCC of each one's ``win_size`` patch at ``q`` minus at ``est``, and
+        the NCC at ``q`` (each ``(len(sel),)``)."""
         img0, img1 = prev_gray.astype(np.float32), next_gray.astype(np.float32)
+        gain, at_q = np.zeros(len(sel)), np.zeros(len(sel))
         step = max(1, (1 << 22) // (win_size[0] * win_size[1]))  # points per block: 16 MB per patch array
         for a in range(0, len(sel), step):
             s = sel[a:a + step]
             query = _patches(img0, p[s], win_size)
-            gain = _ncc(query, _patches(img1, q[s], win_size)) - _ncc(query, _patches(img1, est[s], win_size))
-            moved = s[(gain >= self.options["dis_margin"]) | agree[a:a + step]]
-            est[moved] = q[moved].astype(est.dtype)
-        return est
+            at_q[a:a + step] = _ncc(query, _patches(img1, q[s], win_size))
+            gain[a:a + step] = at_q[a:a + step] - _ncc(query, _patches(img1, est[s], win_size))
+        return gain, at_q
+
+    def _dis_features(self, prev_gray, next_gray, p, est, q, back, found, score, win_size, sel) -> np.ndarray:
+        """The learned selector's features (:data:`cvdeeppt.selector.FEATURES`) of the points ``sel``:
+        ``(len(sel), len(FEATURES))`` float64. ``est`` the tracker's result, ``q`` and ``back`` from
+        :meth:`_dis_candidates`, ``found`` and ``score`` per point."""
+        if len(sel) == 0:
+            return np.zeros((0, 10))
+        gain, at_q = self._ncc_gain(prev_gray, next_gray, p, est, q, sel, win_size)
+        pp, pn = self.pyramid(prev_gray), self.pyramid(next_gray)
+        logit = self._logit_at(pp, pn, p[sel], q[sel]) - self._logit_at(pp, pn, p[sel], est[sel])
+        if self.options["neighbours"] > 0:
+            nbr = self._neighbour_flow(p, est - p, found, at=sel)
+        else:  # (no neighbours: their motion is taken as the tracker's own)
+            nbr = est[sel] - p[sel]
+        off_est, off_dis = np.abs(est[sel] - p[sel] - nbr).max(1), np.abs(q[sel] - p[sel] - nbr).max(1)
+        apart = np.abs(est[sel] - q[sel]).max(1)
+        return np.stack([gain, at_q, logit, np.log1p(back[sel]), np.log1p(off_est), np.log1p(off_dis),
+                         off_est - off_dis, found[sel].astype(np.float64), score[sel].astype(np.float64),
+                         np.log1p(apart)], 1)
 
     def _doubted(self, p, est, sc, on_border, eig, found, min_eig_threshold) -> np.ndarray:
         """Found points (bool per point) scoring under ``trust_threshold`` whose motion is more than

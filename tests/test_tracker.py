@@ -176,9 +176,10 @@ def test_fallback_places_untrackable_points_by_their_found_neighbours():
     assert not r_on.found[:20].any() and r_on.found[20:].mean() > 0.9
     assert np.quantile(err_on, 0.9) < 0.1 and np.median(err_off) > 1.0, (err_on, err_off)
     # without the fallback, the DIS hypothesis places them: a flat patch correlates alike everywhere (NCC
-    # 0), so it is dis_agree that moves them, DIS's motion being that of the found points around
+    # 0), so it is dis_agree that moves them, DIS's motion being that of the found points around (the
+    # rules: the learned selector off)
     for agree, placed in ((1.0, True), (0.0, False)):
-        r_dis = DeepTracker(fallback=False, dis_agree=agree).track(img, nxt, pts, max_level=2)
+        r_dis = DeepTracker(fallback=False, dis_agree=agree, dis_select=0.0).track(img, nxt, pts, max_level=2)
         err_dis = np.abs(r_dis.points[:20] - (blank + shift)).max(1)
         assert np.quantile(err_dis, 0.9) < 0.3 if placed else np.median(err_dis) > 1.0, err_dis
     # neighbours that disagree (spread above fallback_spread, no affine fit) place nobody
@@ -481,7 +482,7 @@ def test_weak_matches_need_their_trusted_neighbours_agreement():
 def test_weak_check_only_withdraws_status(pair, points):
     """Off or on, the points go to the same places where they are found; on, some weak ones lose their
     status but stay where they went (a high trust_threshold and a tight check, so that some do)."""
-    kw = dict(trust_threshold=0.95)
+    kw = dict(trust_threshold=0.95, dis_check=0.0)  # (the DIS hypothesis's learned choice reads the status)
     on = DeepTracker(weak_check=0.1, **kw).track(pair[0], pair[1], points, max_level=1)
     off = DeepTracker(weak_check=0.0, **kw).track(pair[0], pair[1], points, max_level=1)
     assert not (on.found & ~off.found).any()
@@ -619,7 +620,7 @@ def test_scale_threshold_gates_the_resized_matches():
     check, whose own pass takes resized matches on score alone, and the fallback), and so is the status
     except where a resized match was turned down."""
     img, nxt, pts, _ = _zoomed(0.75, 120, 160)
-    kw = dict(fb_check=0.0, fallback=False, scale_votes=0)
+    kw = dict(fb_check=0.0, fallback=False, scale_votes=0, dis_check=0.0)  # (the DIS choice reads the score)
     plain = DeepTracker(scales=(), **kw).track(img, nxt, pts, max_level=3)
     gated = DeepTracker(scale_threshold=2.0, **kw).track(img, nxt, pts, max_level=3)
     free = DeepTracker(**kw).track(img, nxt, pts, max_level=3)

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import cvdeeppt
+from cvdeeppt.selector import SELECTORS
 from cvdeeppt.weights import MODEL_CARDS, WEIGHTS, WeightsError, load_pretrained, weights_path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,7 +66,7 @@ def test_no_network_at_import_or_run_time(monkeypatch):
     assert tracker.track(img, img, np.array([[32.0, 32.0]])).points.shape == (1, 2)
 
 
-def test_built_wheel_contains_the_weights(tmp_path):
+def test_built_wheel_contains_the_weights_and_selectors(tmp_path):
     pytest.importorskip("wheel")
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
                     "-w", str(tmp_path), str(ROOT)], check=True, capture_output=True)
@@ -73,3 +74,4 @@ def test_built_wheel_contains_the_weights(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     for name in WEIGHTS:
         assert f"cvdeeppt/weights/{WEIGHTS[name][0]}" in names and f"cvdeeppt/weights/{MODEL_CARDS[name]}" in names
+        assert f"cvdeeppt/weights/{SELECTORS[name][0]}" in names  # the learned DIS choice

@@ -1,0 +1,153 @@
+"""The learned deep-vs-DIS selector (dis_select): packaged per model, checked, fitted, applied."""
+import hashlib
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from cvdeeppt import DeepTracker, InputError, WeightsError, load_pretrained
+from cvdeeppt.selector import FEATURES, SELECTORS, DisSelector, load_selector
+from cvdeeppt.train.selector import collect, fit, main
+from cvdeeppt.weights import MODEL_CARDS, WEIGHTS
+from tests.conftest import textured_image
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def pair():
+    img = textured_image(240, 900)
+    m = np.float32([[1.01, 0.0, 3.5], [0.0, 1.01, -2.0]])  # zoom and shift: motion up to ~12 px
+    return img, cv2.warpAffine(img, m, (900, 240), borderMode=cv2.BORDER_REFLECT)
+
+
+def _constant(z: float) -> DisSelector:
+    """A selector whose probability is sigmoid(z) for every point."""
+    n = len(FEATURES)
+    return DisSelector(np.zeros(n), np.ones(n), np.zeros(n), z)
+
+
+@pytest.mark.parametrize("name", sorted(WEIGHTS))
+def test_every_packaged_model_has_a_checked_selector_fitted_for_it(name):
+    sel = load_selector(name)
+    assert isinstance(sel, DisSelector) and sel.coef.shape == (len(FEATURES),)
+    file, sha256 = SELECTORS[name]
+    data = (ROOT / "cvdeeppt" / "weights" / file).read_bytes()
+    assert hashlib.sha256(data).hexdigest() == sha256
+    # fitted on that model's own results, at seeds other than the embedded benchmark's (0)
+    assert sel.provenance["model"] == name and sel.provenance["model_sha256"] == WEIGHTS[name][1]
+    assert sel.provenance["seed"] != 0 and sel.provenance["command"].startswith("python -m cvdeeppt.train.selector")
+    card = (ROOT / "cvdeeppt" / "weights" / MODEL_CARDS[name]).read_text()
+    assert sha256 in card and f"`{file}`" in card
+    assert DeepTracker(name).selector.to_json() == sel.to_json()
+    assert DeepTracker(load_pretrained(name)).selector is None  # a model instance: no packaged choice
+
+
+def test_altered_or_foreign_selector_files_fail_clearly(monkeypatch, tmp_path):
+    file, sha256 = SELECTORS["deeppt"]
+    monkeypatch.setitem(SELECTORS, "deeppt", (file, "0" * 64))
+    with pytest.raises(WeightsError, match="selector 'deeppt': sha256 of .* expected 0000"):
+        load_selector("deeppt")
+    with pytest.raises(WeightsError, match="selector 'deeppt': sha256"):
+        DeepTracker("deeppt")
+    monkeypatch.setitem(SELECTORS, "deeppt", ("missing.json", sha256))
+    with pytest.raises(WeightsError, match="cannot read"):
+        load_selector("deeppt")
+    good = json.loads(_constant(0.0).to_json())
+    for change, match in (({"features": ["x"]}, "features"), ({"coef": [1.0]}, "must hold"),
+                          ({"scale": [0.0] * len(FEATURES)}, "scales positive"),
+                          ({"intercept": float("nan")}, "finite")):
+        with pytest.raises(WeightsError, match=f"mine: not a DIS selector file: .*{match}"):
+            DisSelector.from_json(json.dumps({**good, **change}), "mine")
+    with pytest.raises(WeightsError, match="not a DIS selector file"):
+        DisSelector.from_json("{", "mine")
+    assert load_selector("no such model") is None
+
+
+def test_selector_round_trips_through_json():
+    rng = np.random.default_rng(0)
+    n = len(FEATURES)
+    sel = DisSelector(rng.normal(size=n), rng.uniform(0.5, 2, n), rng.normal(size=n), 0.3, {"seed": 3})
+    back = DisSelector.from_json(sel.to_json())
+    X = rng.normal(size=(50, n))
+    np.testing.assert_array_equal(back.probability(X), sel.probability(X))
+    assert back.provenance == {"seed": 3}
+    assert np.all((sel.probability(X * 1e6) >= 0) & (sel.probability(X * 1e6) <= 1))  # no overflow
+
+
+def test_selector_decides_the_dis_move_and_keeps_the_input(pair):
+    """Where the packaged selector applies, its probability alone decides (the NCC rule's margin does not);
+    dis_select 0 and a model without one go back to the rule."""
+    prev, nxt = pair
+    rng = np.random.default_rng(1)
+    p = rng.uniform((40, 40), (860, 200), (300, 2))
+    truth = p * 1.01 + (3.5, -2.0)
+    est = truth.copy()
+    est[::2] += (6.0, -4.0)
+    before = est.copy()
+    found, score = np.ones(len(p), bool), np.full(len(p), 0.9, np.float32)
+    tracker = DeepTracker(dis_margin=2.0, dis_agree=0.0)  # the rule moves nothing
+    np.testing.assert_array_equal(tracker._dis_hypothesis(prev, nxt, p, est, (21, 21)), est)  # (no status: rule)
+    tracker.selector = _constant(30.0)  # always DIS
+    out = tracker._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score)
+    assert np.mean(np.abs(out - truth).max(1) < 0.5) > 0.95  # every point at DIS's (right) position
+    tracker.selector = _constant(-30.0)  # never
+    np.testing.assert_array_equal(tracker._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score), est)
+    # the packaged one moves the misplaced points and leaves the right ones
+    packaged = DeepTracker(dis_margin=2.0, dis_agree=0.0)._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score)
+    err = np.abs(packaged - truth).max(1)
+    assert np.mean(err[::2] < 0.5) > 0.9 and np.mean(err[1::2] < 0.1) > 0.95
+    off = DeepTracker(dis_margin=2.0, dis_agree=0.0, dis_select=0.0)
+    np.testing.assert_array_equal(off._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score), est)
+    np.testing.assert_array_equal(est, before)
+    for bad in (-0.1, 1.5, float("nan"), True):
+        with pytest.raises(InputError, match="option dis_select"):
+            DeepTracker(dis_select=bad)
+
+
+def test_features_are_finite_and_named(pair):
+    prev, nxt = pair
+    tracker = DeepTracker(dis_check=0.0)
+    p = np.random.default_rng(2).uniform((10, 10), (890, 230), (200, 2)).astype(np.float32)
+    r = tracker.track(prev, nxt, p)
+    q, back, sel = tracker._dis_candidates(prev, nxt, p.astype(np.float64), r.points.astype(np.float64), (21, 21))
+    X = tracker._dis_features(prev, nxt, p.astype(np.float64), r.points.astype(np.float64), q, back, r.found,
+                              r.score, (21, 21), sel)
+    assert X.shape == (len(sel), len(FEATURES)) and np.isfinite(X).all() and len(sel) > 150
+    assert set(np.unique(X[:, FEATURES.index("found")])) <= {0.0, 1.0}
+    gain = X[:, FEATURES.index("ncc_gain")]
+    assert np.all(np.abs(gain) <= 2) and np.all(np.abs(X[:, FEATURES.index("ncc_dis")]) <= 1)
+
+
+def test_fit_learns_which_answer_is_nearer():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(4000, len(FEATURES)))
+    dis_better = X[:, 0] + 0.3 * rng.normal(size=len(X)) > 0.5
+    e_track = np.where(dis_better, 3.0, 0.2)
+    e_dis = np.where(dis_better, 0.2, 3.0)
+    sel = fit(X, e_track, e_dis)
+    pr = sel.probability(X)
+    assert np.mean((pr > 0.5) == dis_better) > 0.9
+    assert sel.coef[0] > 0 and np.argmax(np.abs(sel.coef)) == 0
+    with pytest.raises(ValueError, match="no points"):
+        fit(X[:0], e_track[:0], e_dis[:0])
+
+
+def test_fit_command_writes_a_selector_the_tracker_reads(tmp_path, capsys):
+    with pytest.raises(ValueError, match="dis_check=0"):
+        collect(DeepTracker("deeppt_fast"), 1, 5, 50, progress=False)
+    out = tmp_path / "sel.json"
+    main(["--model", "deeppt_fast", "--out", str(out), "--pairs", "1", "--points", "80", "--seed", "5",
+          "--no-progress"])
+    text = out.read_text()
+    assert hashlib.sha256(text.encode()).hexdigest() in capsys.readouterr().out
+    sel = DisSelector.from_json(text)
+    assert sel.provenance["model"] == "deeppt_fast" and sel.provenance["pairs"] == 1 and sel.provenance["seed"] == 5
+    assert 10 < sel.provenance["points"] <= 80
+    for args, match in ((["--pairs", "0"], "--pairs"), (["--l2", "-1"], "--l2")):
+        with pytest.raises(SystemExit):
+            main(["--out", str(out), *args])
+        assert match in capsys.readouterr().err
+
