@@ -254,11 +254,12 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         agree within 4 px, refined by Lucas-Kanade where that agrees (the tracker's ``fallback``): a
         best guess, still with status 0. (A region's match with frame t resized, and a point the
         ``weak_check`` withdrew, stay where they went.) Last, a point moves to where OpenCV's DIS dense
-        flow takes it where that flow is consistent both ways within 0.5 px and the point's ``winSize``
-        patch correlates better there by 0.05 (NCC), or DIS's motion is over 1 px nearer the median
-        motion of its 8 nearest found points than the tracker's, unless either patch holds a pixel of
-        250 or more (the tracker's ``dis_check``, ``dis_margin``, ``dis_agree``, ``dis_saturation``);
-        its status and err stay.
+        flow takes it where the model's learned selector puts the probability that DIS is the nearer
+        over 0.7 (a logistic regression on the patch correlations there and at the tracker's result,
+        the matcher's logit, DIS's consistency both ways, both answers' distances from the median
+        motion of the point's 8 nearest found points, status and score; fitted on generated pairs),
+        unless either patch holds a pixel of 250 or more (the tracker's ``dis_check``,
+        ``dis_select``, ``dis_saturation``); its status and err stay.
     status : ndarray
         ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
         window, its tracking score at least 0.5 (the tracker's ``score_threshold``), its patch textured

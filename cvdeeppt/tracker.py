@@ -814,10 +814,11 @@ class DeepTracker:
         (where both do, the guess the matcher's logit prefers; each refined by Lucas-Kanade where it
         agrees) and keep ``found``
         False (a region's resized match and a point ``weak_check`` withdrew stay where they went).
-        With ``dis_check``, a point then moves to where OpenCV's DIS dense flow takes it where that
-        flow is consistent both ways and the point's ``win_size`` patch fits better there by
-        ``dis_margin`` (NCC), unless either patch holds saturated pixels (``dis_saturation``); its
-        ``found`` and score stay.
+        With ``dis_check``, a point then moves to where OpenCV's DIS dense flow takes it where the
+        packaged model's learned selector prefers it (``dis_select``; without one: where that flow is
+        consistent both ways and the point's ``win_size`` patch fits better there by ``dis_margin``
+        (NCC), or its motion is nearer its found neighbours', ``dis_agree``), unless either patch holds
+        saturated pixels (``dis_saturation``); its ``found`` and score stay.
         ``min_eigenvalues`` is accepted for callers that ask for ``min_eig``; it is always computed.
         Bad arguments raise :class:`~cvdeeppt.InputError`.
         """

@@ -66,11 +66,11 @@ def _acc(results, name):
 
 @_xfail({
     ("deep", "sintel_final"):
-        "measured deep 76.6/89.0 % (bf16, emulated on an AVX2 CPU), 76.5/89.1 % (mixed) vs KLT-FB 66.7/80.9 % "
-        "at 1/3 px, target KLT-FB + 10",
+        "measured deep 77.0/89.7 % (bf16, emulated on an AVX2 CPU), 77.0/89.6 % (mixed; at 3 px 1842 of 2055 "
+        "points, the bar 1869; 1 px met) vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
     ("deep_fast", "sintel_final"):
-        "measured deep_fast 76.7/89.5 % (bf16, emulated on an AVX2 CPU), 76.7/89.3 % (mixed; 1576 of 2055 "
-        "points at 1 px, the bar 1577) vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+        "measured deep_fast 77.3/90.4 % (bf16, emulated on an AVX2 CPU), 77.5/90.3 % (mixed; at 3 px 1856 of 2055 "
+        "points, the bar 1869; 1 px met) vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, method, name):
     a = _acc(results, name)
