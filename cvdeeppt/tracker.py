@@ -17,7 +17,7 @@ import torch
 
 from . import _opencv
 from .model import RADIUS, RECEPTIVE_FIELD, WINDOW, DeepPT, normalize, subpixel_peak
-from .selector import DisSelector, load_selector
+from .selector import FEATURES, DisSelector, load_selector
 from .weights import load_pretrained
 
 __all__ = ["DEFAULTS", "MODEL_DEFAULTS", "DeepTracker", "TrackResult"]
@@ -997,10 +997,14 @@ class DeepTracker:
         ``(len(sel), len(FEATURES))`` float64. ``est`` the tracker's result, ``q`` and ``back`` from
         :meth:`_dis_candidates`, ``found`` and ``score`` per point."""
         if len(sel) == 0:
-            return np.zeros((0, 10))
+            return np.zeros((0, len(FEATURES)))
         gain, at_q = self._ncc_gain(prev_gray, next_gray, p, est, q, sel, win_size)
         pp, pn = self.pyramid(prev_gray), self.pyramid(next_gray)
-        logit = self._logit_at(pp, pn, p[sel], q[sel]) - self._logit_at(pp, pn, p[sel], est[sel])
+        logit = np.empty(len(sel))
+        step = self.options["point_chunk"]  # (bounds the gathered feature vectors' memory)
+        for a in range(0, len(sel), step):
+            s = sel[a:a + step]
+            logit[a:a + step] = self._logit_at(pp, pn, p[s], q[s]) - self._logit_at(pp, pn, p[s], est[s])
         if self.options["neighbours"] > 0:
             nbr = self._neighbour_flow(p, est - p, found, at=sel)
         else:  # (no neighbours: their motion is taken as the tracker's own)
