@@ -17,7 +17,7 @@ import numpy as np
 
 from .weights import WeightsError
 
-__all__ = ["FEATURES", "SELECTORS", "DisSelector", "load_selector"]
+__all__ = ["FEATURES", "FINE_SELECTORS", "SELECTORS", "DisSelector", "load_selector"]
 
 #: the features, in order (computed by ``DeepTracker._dis_features``; "tracker" is the tracker's result
 #: before the DIS hypothesis, "DIS" the position DIS's forward flow gives, "neighbours" the median motion
@@ -35,10 +35,16 @@ FEATURES = (
     "log_apart",         # log1p of the distance between the tracker's result and DIS's position
 )
 
-# packaged model name -> (file in cvdeeppt/weights/, sha256 of that file); the model's card states both
+# packaged model name -> (file in cvdeeppt/weights/, sha256 of that file); the model's card states both.
+# SELECTORS judge DIS's preset MEDIUM, FINE_SELECTORS DIS at finest scale 0 (the tracker's dis_fine)
 SELECTORS: dict[str, tuple[str, str]] = {
     "deeppt": ("dis_select_deeppt.json", "f5a13c1d29aae711936af6178741c5010a8dafe6e341afb74096cd39df873185"),
     "deeppt_fast": ("dis_select_deeppt_fast.json", "1fcc0c4165521a894536ca464bf216a937cf3e4eebc127d7cf205b9201230baf"),
+}
+FINE_SELECTORS: dict[str, tuple[str, str]] = {
+    "deeppt": ("dis_select_fine_deeppt.json", "30192bb352e9a51fa9d46f04e93b0cd82ddb9c414b57f426157dddbc66d95908"),
+    "deeppt_fast": ("dis_select_fine_deeppt_fast.json",
+                    "4d0a552101fc5b225fd1d1f8ddc128be5cc2fa3e2ad1fa3f674c6c1fb0052b38"),
 }
 
 
@@ -82,11 +88,13 @@ class DisSelector:
         return cls(*arrays, intercept, blob.get("provenance", {}))
 
 
-def load_selector(name: str) -> DisSelector | None:
-    """The packaged selector of model ``name``, sha256 checked; ``None`` where the model has none."""
-    if name not in SELECTORS:
+def load_selector(name: str, fine: bool = False) -> DisSelector | None:
+    """The packaged selector of model ``name`` (``fine``: the one for DIS at finest scale 0,
+    :data:`FINE_SELECTORS`), sha256 checked; ``None`` where the model has none."""
+    registry = FINE_SELECTORS if fine else SELECTORS
+    if name not in registry:
         return None
-    file, sha256 = SELECTORS[name]
+    file, sha256 = registry[name]
     path = resources.files("cvdeeppt") / "weights" / file
     try:
         data = path.read_bytes()

@@ -90,6 +90,10 @@ DEFAULTS = {
                               # inside both patches' saturation check moves to DIS's position where the
                               # selector's probability that DIS is nearer the truth exceeds this (0, or a model
                               # without one: those rules; dis_check 0 still turns the DIS hypothesis off)
+    "dis_fine": 0.0,          # > 0: with dis_select, also DIS at its finest scale 0 (preset MEDIUM otherwise, both
+                              # ways), judged by the packaged model's second selector; that position stands where
+                              # its probability exceeds this and the first selector's (0: off; a model without
+                              # one: off)
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
@@ -291,7 +295,8 @@ _MAXIMA = {"scale_votes": 256,  # options with an upper bound (memory: a row of 
            "lazy_tile": 4096,   # a tile's tower input;
            "lazy_share": 1.0,   # a share;
            "dis_saturation": 256,  # a grey level, 256: no pixel is saturated;
-           "dis_select": 1.0}  # a probability)
+           "dis_select": 1.0,  # a probability;
+           "dis_fine": 1.0}  # a probability)
 # the fallback's affine fit: the ridge on its linear part (px^2; among 0.3 to 300 on the shared pairs, 1 to 3
 # equal and best) and the largest gradient of the motion it believes (px per px; a steeper fit comes from
 # nearly collinear neighbours, not from a surface; 0.5 cost 0.2 point on Sintel, 1 nothing)
@@ -481,6 +486,8 @@ class DeepTracker:
         net = load_pretrained(model) if isinstance(model, str) else model
         # the packaged model's learned deep-vs-DIS choice (dis_select), None for a model instance
         self.selector: DisSelector | None = load_selector(model) if isinstance(model, str) else None
+        # ... and its choice of DIS at finest scale 0 (dis_fine)
+        self.fine_selector: DisSelector | None = load_selector(model, fine=True) if isinstance(model, str) else None
         net = net.eval()
         self.net: DeepPT = net.to(self.device)
         # the tower's and the matching's dtype, and the kept feature maps' (half the memory in "mixed")
@@ -926,7 +933,9 @@ class DeepTracker:
         """``est`` (n, 2), with each point moved to DIS's dense-flow position where neither patch (the
         point's, DIS's) holds a pixel at ``dis_saturation`` or above and, with the model's learned selector
         (``dis_select``; ``found`` and ``score`` per point given), its probability that DIS is nearer the
-        truth exceeds ``dis_select``; else where that flow is consistent both ways (``dis_check``) and the
+        truth exceeds ``dis_select`` (with ``dis_fine`` and the model's second selector, DIS at finest scale
+        0 stands instead where that selector's probability exceeds ``dis_fine`` and the first's); else
+        where that flow is consistent both ways (``dis_check``) and the
         point's ``win_size`` patch correlates better there (by ``dis_margin``) than at ``est``, or DIS's
         motion is nearer the median motion of the point's nearest ``found`` points (bool per point; None:
         no such test) by more than ``dis_agree``. Status is the caller's: it is not changed. Images with a
@@ -936,12 +945,22 @@ class DeepTracker:
         if cand is None:
             return est
         q, back, sel = cand
-        est = est.copy()
         if self.selector is not None and self.options["dis_select"] > 0 and found is not None and score is not None:
-            X = self._dis_features(prev_gray, next_gray, p, est, q, back, found, score, win_size, sel)
-            moved = sel[self.selector.probability(X) > self.options["dis_select"]]
-            est[moved] = q[moved].astype(est.dtype)
-            return est
+            out = est.copy()
+            prob = np.zeros(len(p))
+            prob[sel] = self.selector.probability(
+                self._dis_features(prev_gray, next_gray, p, est, q, back, found, score, win_size, sel))
+            moved = sel[prob[sel] > self.options["dis_select"]]
+            out[moved] = q[moved].astype(out.dtype)
+            if self.fine_selector is not None and self.options["dis_fine"] > 0:
+                # the second candidate, judged against the tracker's own result too; the likelier one stands
+                q2, back2, sel2 = self._dis_candidates(prev_gray, next_gray, p, est, win_size, finest=0)
+                prob2 = self.fine_selector.probability(
+                    self._dis_features(prev_gray, next_gray, p, est, q2, back2, found, score, win_size, sel2))
+                moved2 = sel2[(prob2 > self.options["dis_fine"]) & (prob2 > prob[sel2])]
+                out[moved2] = q2[moved2].astype(out.dtype)
+            return out
+        est = est.copy()
         sel = sel[back[sel] < self.options["dis_check"]]
         agree = np.zeros(len(sel), bool)
         if found is not None and self.options["dis_agree"] > 0 and self.options["neighbours"] > 0 and len(sel):
@@ -954,10 +973,11 @@ class DeepTracker:
         est[moved] = q[moved].astype(est.dtype)
         return est
 
-    def _dis_candidates(self, prev_gray, next_gray, p, est, win_size):
-        """DIS's (preset MEDIUM, both ways) position ``q`` (n, 2) of each point, its backward error ``(n,)``
-        (px, larger coordinate) and the indices of the points it may move: ``q`` in the image, ``est``
-        finite, neither patch saturated (``dis_saturation``). None on images cv2.remap cannot take."""
+    def _dis_candidates(self, prev_gray, next_gray, p, est, win_size, finest: int | None = None):
+        """DIS's (preset MEDIUM, both ways; ``finest``: at that finest scale) position ``q`` (n, 2) of each
+        point, its backward error ``(n,)`` (px, larger coordinate) and the indices of the points it may
+        move: ``q`` in the image, ``est`` finite, neither patch saturated (``dis_saturation``). None on
+        images cv2.remap cannot take."""
         h, w = prev_gray.shape
         if max(h, w) >= np.iinfo(np.int16).max:
             return None
@@ -967,6 +987,8 @@ class DeepTracker:
         # (a fresh object per call: on an image too small for its scales, cv2's DIS lowers its own finest
         # scale for good)
         dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        if finest is not None:
+            dis.setFinestScale(finest)
         forward, backward = dis.calc(img0, img1, None), dis.calc(img1, img0, None)
         f = _sample(forward, p)
         q = p + f

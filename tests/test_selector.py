@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cvdeeppt import DeepTracker, InputError, WeightsError, load_pretrained
-from cvdeeppt.selector import FEATURES, SELECTORS, DisSelector, load_selector
+from cvdeeppt.selector import FEATURES, FINE_SELECTORS, SELECTORS, DisSelector, load_selector
 from cvdeeppt.train.selector import collect, fit, main
 from cvdeeppt.weights import MODEL_CARDS, WEIGHTS
 from tests.conftest import textured_image
@@ -29,11 +29,13 @@ def _constant(z: float) -> DisSelector:
     return DisSelector(np.zeros(n), np.ones(n), np.zeros(n), z)
 
 
+@pytest.mark.parametrize("fine", [False, True])
 @pytest.mark.parametrize("name", sorted(WEIGHTS))
-def test_every_packaged_model_has_a_checked_selector_fitted_for_it(name):
-    sel = load_selector(name)
+def test_every_packaged_model_has_a_checked_selector_fitted_for_it(name, fine):
+    sel = load_selector(name, fine=fine)
     assert isinstance(sel, DisSelector) and sel.coef.shape == (len(FEATURES),)
-    file, sha256 = SELECTORS[name]
+    file, sha256 = (FINE_SELECTORS if fine else SELECTORS)[name]
+    assert sel.provenance.get("finest_scale") == (0 if fine else None)
     data = (ROOT / "cvdeeppt" / "weights" / file).read_bytes()
     assert hashlib.sha256(data).hexdigest() == sha256
     # fitted on that model's own results, at seeds other than the embedded benchmark's (0)
@@ -41,8 +43,10 @@ def test_every_packaged_model_has_a_checked_selector_fitted_for_it(name):
     assert sel.provenance["seed"] != 0 and sel.provenance["command"].startswith("python -m cvdeeppt.train.selector")
     card = (ROOT / "cvdeeppt" / "weights" / MODEL_CARDS[name]).read_text()
     assert sha256 in card and f"`{file}`" in card
-    assert DeepTracker(name).selector.to_json() == sel.to_json()
-    assert DeepTracker(load_pretrained(name)).selector is None  # a model instance: no packaged choice
+    tracker = DeepTracker(name)
+    assert (tracker.fine_selector if fine else tracker.selector).to_json() == sel.to_json()
+    instance = DeepTracker(load_pretrained(name))
+    assert instance.selector is None and instance.fine_selector is None  # a model instance: no packaged choice
 
 
 def test_altered_or_foreign_selector_files_fail_clearly(monkeypatch, tmp_path):
@@ -105,6 +109,32 @@ def test_selector_decides_the_dis_move_and_keeps_the_input(pair):
     for bad in (-0.1, 1.5, float("nan"), True):
         with pytest.raises(InputError, match="option dis_select"):
             DeepTracker(dis_select=bad)
+
+
+def test_fine_dis_candidate_stands_where_its_selector_is_the_likelier(pair):
+    """dis_fine: DIS at finest scale 0 is a second candidate, judged by the second selector against the
+    tracker's result; it stands where its probability exceeds dis_fine and the first selector's."""
+    prev, nxt = pair
+    rng = np.random.default_rng(4)
+    p = rng.uniform((40, 40), (860, 200), (200, 2))
+    est = p * 1.01 + (3.5, -2.0)
+    est[::2] += (6.0, -4.0)
+    found, score = np.ones(len(p), bool), np.full(len(p), 0.9, np.float32)
+    tracker = DeepTracker(dis_fine=0.7)
+    q1, _, sel1 = tracker._dis_candidates(prev, nxt, p, est, (21, 21))
+    q2, _, sel2 = tracker._dis_candidates(prev, nxt, p, est, (21, 21), finest=0)
+    assert len(sel1) > 150 and np.array_equal(sel1, sel2) and np.abs(q1 - q2).max() > 0  # (two candidates)
+    for z1, z2, want in ((30.0, -30.0, q1), (-30.0, 30.0, q2), (5.0, 30.0, q2), (30.0, 30.0, q1)):
+        tracker.selector, tracker.fine_selector = _constant(z1), _constant(z2)
+        out = tracker._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score)
+        np.testing.assert_array_equal(out[sel1], want[sel1].astype(out.dtype))
+    tracker.selector, tracker.fine_selector = _constant(-30.0), _constant(0.0)  # 0.5: under dis_fine
+    np.testing.assert_array_equal(tracker._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score), est)
+    off = DeepTracker(dis_fine=0.0)
+    off.selector, off.fine_selector = _constant(-30.0), _constant(30.0)
+    np.testing.assert_array_equal(off._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score), est)
+    with pytest.raises(InputError, match="option dis_fine"):
+        DeepTracker(dis_fine=2.0)
 
 
 def test_features_are_finite_and_named(pair):

@@ -29,10 +29,12 @@ from ..weights import WEIGHTS
 __all__ = ["collect", "fit"]
 
 
-def collect(tracker: DeepTracker, pairs: int, seed: int, points: int, progress: bool = True):
+def collect(tracker: DeepTracker, pairs: int, seed: int, points: int, progress: bool = True,
+            finest: int | None = None):
     """Features ``(n, len(FEATURES))`` and the tracker's and DIS's errors ``(n,)`` (px) of the points the
     DIS hypothesis may move, on ``pairs`` generated pairs of seed ``seed``, ``points`` per pair.
-    ``tracker`` must have its DIS hypothesis off (``dis_check=0``)."""
+    ``tracker`` must have its DIS hypothesis off (``dis_check=0``). ``finest``: DIS at that finest scale
+    (the candidate of the tracker's ``dis_fine``; None: preset MEDIUM's own)."""
     from compare.datasets.base import FlowSample
     from compare.datasets.synthetic import render_kitti_pair
     from compare.methods import LK_PARAMS
@@ -50,7 +52,7 @@ def collect(tracker: DeepTracker, pairs: int, seed: int, points: int, progress: 
         r = tracker.track(g1, g2, run.p0.astype(np.float32), max_level=LK_PARAMS["maxLevel"],
                           win_size=LK_PARAMS["winSize"], criteria=LK_PARAMS["criteria"])
         est = r.points.astype(np.float64)
-        q, back, sel = tracker._dis_candidates(g1, g2, p, est, LK_PARAMS["winSize"])
+        q, back, sel = tracker._dis_candidates(g1, g2, p, est, LK_PARAMS["winSize"], finest=finest)
         rows.append(tracker._dis_features(g1, g2, p, est, q, back, r.found, r.score, LK_PARAMS["winSize"], sel))
         e_track.append(np.linalg.norm(est[sel] - run.gt[sel], axis=1))
         e_dis.append(np.linalg.norm(q[sel] - run.gt[sel], axis=1))
@@ -86,6 +88,9 @@ def main(argv=None) -> None:
     p.add_argument("--cap", type=float, default=3.0, help="errors capped at this (px, default 3)")
     p.add_argument("--floor", type=float, default=0.05, help="weight added to every point (default 0.05)")
     p.add_argument("--l2", type=float, default=1e-3, help="L2 penalty (default 1e-3)")
+    p.add_argument("--finest-scale", type=int, default=None, choices=[0],
+                   help="fit the selector of DIS at this finest scale (0: the tracker's dis_fine candidate; "
+                        "default: preset MEDIUM's own, dis_select's)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     for name in ("pairs", "points"):
@@ -96,13 +101,15 @@ def main(argv=None) -> None:
             p.error(f"argument --{name}: expected a finite number >= 0, got {getattr(args, name)}")
     t0 = time.perf_counter()
     tracker = DeepTracker(args.model, dis_check=0.0)
-    X, e_track, e_dis = collect(tracker, args.pairs, args.seed, args.points, progress=not args.no_progress)
+    X, e_track, e_dis = collect(tracker, args.pairs, args.seed, args.points, progress=not args.no_progress,
+                                finest=args.finest_scale)
     sel = fit(X, e_track, e_dis, args.cap, args.floor, args.l2)
     moved = sel.probability(X) > tracker.options["dis_select"]
     err = np.where(moved, e_dis, e_track)
     provenance = {
         "command": "python -m cvdeeppt.train.selector " + " ".join(sys.argv[1:] if argv is None else argv),
-        "model": args.model, "model_sha256": WEIGHTS[args.model][1], "pairs": args.pairs, "seed": args.seed,
+        "model": args.model, "model_sha256": WEIGHTS[args.model][1], "finest_scale": args.finest_scale,
+        "pairs": args.pairs, "seed": args.seed,
         "points": int(len(X)), "cap": args.cap, "floor": args.floor, "l2": args.l2,
         "seconds": round(time.perf_counter() - t0, 1), "precision": tracker.options["precision"],
         "opencv": cv2.__version__, "torch": torch.__version__, "machine": platform.machine(),
