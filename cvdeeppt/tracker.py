@@ -946,17 +946,21 @@ class DeepTracker:
             return est
         q, back, sel = cand
         if self.selector is not None and self.options["dis_select"] > 0 and found is not None and score is not None:
+            fine = self.fine_selector is not None and self.options["dis_fine"] > 0
+            # the second candidate (DIS at finest scale 0), judged against the tracker's own result too
+            q2, back2, sel2 = (self._dis_candidates(prev_gray, next_gray, p, est, win_size, finest=0) if fine
+                               else (None, None, sel[:0]))
+            # the tracker's side of the features, computed once for both candidates
+            own = self._own_terms(prev_gray, next_gray, p, est, found, win_size, np.union1d(sel, sel2))
             out = est.copy()
             prob = np.zeros(len(p))
             prob[sel] = self.selector.probability(
-                self._dis_features(prev_gray, next_gray, p, est, q, back, found, score, win_size, sel))
+                self._dis_features(prev_gray, next_gray, p, est, q, back, found, score, win_size, sel, own))
             moved = sel[prob[sel] > self.options["dis_select"]]
             out[moved] = q[moved].astype(out.dtype)
-            if self.fine_selector is not None and self.options["dis_fine"] > 0:
-                # the second candidate, judged against the tracker's own result too; the likelier one stands
-                q2, back2, sel2 = self._dis_candidates(prev_gray, next_gray, p, est, win_size, finest=0)
+            if fine:  # the likelier candidate stands
                 prob2 = self.fine_selector.probability(
-                    self._dis_features(prev_gray, next_gray, p, est, q2, back2, found, score, win_size, sel2))
+                    self._dis_features(prev_gray, next_gray, p, est, q2, back2, found, score, win_size, sel2, own))
                 moved2 = sel2[(prob2 > self.options["dis_fine"]) & (prob2 > prob[sel2])]
                 out[moved2] = q2[moved2].astype(out.dtype)
             return out
@@ -968,7 +972,7 @@ class DeepTracker:
             nbr = self._neighbour_flow(p, est - p, found, at=sel)
             off_est, off_dis = np.abs(est[sel] - p[sel] - nbr).max(1), np.abs(q[sel] - p[sel] - nbr).max(1)
             agree = off_est - off_dis > self.options["dis_agree"]
-        gain = self._ncc_gain(prev_gray, next_gray, p, est, q, sel, win_size)[0]
+        gain = self._ncc_gain(prev_gray, next_gray, p, est, q, sel, win_size)
         moved = sel[(gain >= self.options["dis_margin"]) | agree]
         est[moved] = q[moved].astype(est.dtype)
         return est
@@ -1001,36 +1005,63 @@ class DeepTracker:
         return q, back, sel
 
     @staticmethod
-    def _ncc_gain(prev_gray, next_gray, p, est, q, sel, win_size):
-        """For the points ``sel``: the NCC of each one's ``win_size`` patch at ``q`` minus at ``est``, and
-        the NCC at ``q`` (each ``(len(sel),)``)."""
+    def _ncc_at(prev_gray, next_gray, p, x, sel, win_size) -> np.ndarray:
+        """For the points ``sel``: the NCC of each one's ``win_size`` patch around ``p`` with the next
+        frame's patch at ``x`` ``(len(sel),)``."""
         img0, img1 = prev_gray.astype(np.float32), next_gray.astype(np.float32)
-        gain, at_q = np.zeros(len(sel)), np.zeros(len(sel))
+        out = np.zeros(len(sel))
         step = max(1, (1 << 22) // (win_size[0] * win_size[1]))  # points per block: 16 MB per patch array
         for a in range(0, len(sel), step):
             s = sel[a:a + step]
-            query = _patches(img0, p[s], win_size)
-            at_q[a:a + step] = _ncc(query, _patches(img1, q[s], win_size))
-            gain[a:a + step] = at_q[a:a + step] - _ncc(query, _patches(img1, est[s], win_size))
-        return gain, at_q
+            out[a:a + step] = _ncc(_patches(img0, p[s], win_size), _patches(img1, x[s], win_size))
+        return out
 
-    def _dis_features(self, prev_gray, next_gray, p, est, q, back, found, score, win_size, sel) -> np.ndarray:
-        """The learned selector's features (:data:`cvdeeppt.selector.FEATURES`) of the points ``sel``:
-        ``(len(sel), len(FEATURES))`` float64. ``est`` the tracker's result, ``q`` and ``back`` from
-        :meth:`_dis_candidates`, ``found`` and ``score`` per point."""
-        if len(sel) == 0:
-            return np.zeros((0, len(FEATURES)))
-        gain, at_q = self._ncc_gain(prev_gray, next_gray, p, est, q, sel, win_size)
+    def _ncc_gain(self, prev_gray, next_gray, p, est, q, sel, win_size) -> np.ndarray:
+        """For the points ``sel``: the NCC of each one's ``win_size`` patch at ``q`` minus at ``est``
+        ``(len(sel),)``."""
+        return self._ncc_at(prev_gray, next_gray, p, q, sel, win_size) - self._ncc_at(prev_gray, next_gray, p, est,
+                                                                                         sel, win_size)
+
+    def _own_terms(self, prev_gray, next_gray, p, est, found, win_size, at):
+        """The tracker's side of the selector's features, for the points ``at``: the NCC of each one's
+        ``win_size`` patch at ``est``, the matcher's logit there and its neighbours' median motion, as
+        arrays over all points ``(n,)``, ``(n,)``, ``(n, 2)`` (NaN outside ``at``)."""
+        ncc, logit, nbr = np.full(len(p), np.nan), np.full(len(p), np.nan), np.full((len(p), 2), np.nan)
+        if len(at) == 0:
+            return ncc, logit, nbr
+        ncc[at] = self._ncc_at(prev_gray, next_gray, p, est, at, win_size)
+        logit[at] = self._logits(prev_gray, next_gray, p, est, at)
+        if self.options["neighbours"] > 0:
+            nbr[at] = self._neighbour_flow(p, est - p, found, at=at)
+        else:  # (no neighbours: their motion is taken as the tracker's own)
+            nbr[at] = est[at] - p[at]
+        return ncc, logit, nbr
+
+    def _logits(self, prev_gray, next_gray, p, pos, sel) -> np.ndarray:
+        """:meth:`_logit_at` of the points ``sel`` at ``pos``, in ``point_chunk`` blocks (which bound the
+        gathered feature vectors' memory): ``(len(sel),)``."""
         pp, pn = self.pyramid(prev_gray), self.pyramid(next_gray)
-        logit = np.empty(len(sel))
-        step = self.options["point_chunk"]  # (bounds the gathered feature vectors' memory)
+        out = np.empty(len(sel))
+        step = self.options["point_chunk"]
         for a in range(0, len(sel), step):
             s = sel[a:a + step]
-            logit[a:a + step] = self._logit_at(pp, pn, p[s], q[s]) - self._logit_at(pp, pn, p[s], est[s])
-        if self.options["neighbours"] > 0:
-            nbr = self._neighbour_flow(p, est - p, found, at=sel)
-        else:  # (no neighbours: their motion is taken as the tracker's own)
-            nbr = est[sel] - p[sel]
+            out[a:a + step] = self._logit_at(pp, pn, p[s], pos[s])
+        return out
+
+    def _dis_features(self, prev_gray, next_gray, p, est, q, back, found, score, win_size, sel,
+                      own=None) -> np.ndarray:
+        """The learned selector's features (:data:`cvdeeppt.selector.FEATURES`) of the points ``sel``:
+        ``(len(sel), len(FEATURES))`` float64. ``est`` the tracker's result, ``q`` and ``back`` from
+        :meth:`_dis_candidates`, ``found`` and ``score`` per point; ``own``: :meth:`_own_terms` for
+        points including ``sel``, if known."""
+        if len(sel) == 0:
+            return np.zeros((0, len(FEATURES)))
+        ncc_est, logit_est, nbr = self._own_terms(prev_gray, next_gray, p, est, found, win_size, sel) if own is None \
+            else own
+        at_q = self._ncc_at(prev_gray, next_gray, p, q, sel, win_size)
+        gain = at_q - ncc_est[sel]
+        logit = self._logits(prev_gray, next_gray, p, q, sel) - logit_est[sel]
+        nbr = nbr[sel]
         off_est, off_dis = np.abs(est[sel] - p[sel] - nbr).max(1), np.abs(q[sel] - p[sel] - nbr).max(1)
         apart = np.abs(est[sel] - q[sel]).max(1)
         return np.stack([gain, at_q, logit, np.log1p(back[sel]), np.log1p(off_est), np.log1p(off_dis),
