@@ -90,7 +90,7 @@ DEFAULTS = {
                               # inside both patches' saturation check moves to DIS's position where the
                               # selector's probability that DIS is nearer the truth exceeds this (0, or a model
                               # without one: those rules; dis_check 0 still turns the DIS hypothesis off)
-    "dis_fine": 0.0,          # > 0: with dis_select, also DIS at its finest scale 0 (preset MEDIUM otherwise, both
+    "dis_fine": 0.7,          # > 0: with dis_select, also DIS at its finest scale 0 (preset MEDIUM otherwise, both
                               # ways), judged by the packaged model's second selector; that position stands where
                               # its probability exceeds this and the first selector's (0: off; a model without
                               # one: off)

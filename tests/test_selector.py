@@ -92,7 +92,7 @@ def test_selector_decides_the_dis_move_and_keeps_the_input(pair):
     est[::2] += (6.0, -4.0)
     before = est.copy()
     found, score = np.ones(len(p), bool), np.full(len(p), 0.9, np.float32)
-    tracker = DeepTracker(dis_margin=2.0, dis_agree=0.0)  # the rule moves nothing
+    tracker = DeepTracker(dis_margin=2.0, dis_agree=0.0, dis_fine=0.0)  # the rule moves nothing (one selector)
     np.testing.assert_array_equal(tracker._dis_hypothesis(prev, nxt, p, est, (21, 21)), est)  # (no status: rule)
     tracker.selector = _constant(30.0)  # always DIS
     out = tracker._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score)
@@ -100,7 +100,8 @@ def test_selector_decides_the_dis_move_and_keeps_the_input(pair):
     tracker.selector = _constant(-30.0)  # never
     np.testing.assert_array_equal(tracker._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score), est)
     # the packaged one moves the misplaced points and leaves the right ones
-    packaged = DeepTracker(dis_margin=2.0, dis_agree=0.0)._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score)
+    packaged = DeepTracker(dis_margin=2.0, dis_agree=0.0, dis_fine=0.0)._dis_hypothesis(prev, nxt, p, est, (21, 21),
+                                                                                         found, score)
     err = np.abs(packaged - truth).max(1)
     assert np.mean(err[::2] < 0.5) > 0.9 and np.mean(err[1::2] < 0.1) > 0.95
     off = DeepTracker(dis_margin=2.0, dis_agree=0.0, dis_select=0.0)
@@ -130,6 +131,10 @@ def test_fine_dis_candidate_stands_where_its_selector_is_the_likelier(pair):
         np.testing.assert_array_equal(out[sel1], want[sel1].astype(out.dtype))
     tracker.selector, tracker.fine_selector = _constant(-30.0), _constant(0.0)  # 0.5: under dis_fine
     np.testing.assert_array_equal(tracker._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score), est)
+    # the packaged pair (the defaults) moves the misplaced points near the truth and keeps the right ones there
+    truth = p * 1.01 + (3.5, -2.0)
+    err = np.abs(DeepTracker()._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score) - truth).max(1)
+    assert np.mean(err[::2] < 0.5) > 0.9 and np.mean(err[1::2] < 0.5) > 0.95
     off = DeepTracker(dis_fine=0.0)
     off.selector, off.fine_selector = _constant(-30.0), _constant(30.0)
     np.testing.assert_array_equal(off._dis_hypothesis(prev, nxt, p, est, (21, 21), found, score), est)
@@ -146,6 +151,12 @@ def test_features_are_finite_and_named(pair):
     X = tracker._dis_features(prev, nxt, p.astype(np.float64), r.points.astype(np.float64), q, back, r.found,
                               r.score, (21, 21), sel)
     assert X.shape == (len(sel), len(FEATURES)) and np.isfinite(X).all() and len(sel) > 150
+    # the tracker's side, computed once for both DIS candidates over more points, gives the same features
+    own = tracker._own_terms(prev, nxt, p.astype(np.float64), r.points.astype(np.float64), r.found, (21, 21),
+                             np.arange(len(p)))
+    np.testing.assert_array_equal(X, tracker._dis_features(prev, nxt, p.astype(np.float64),
+                                                           r.points.astype(np.float64), q, back, r.found, r.score,
+                                                           (21, 21), sel, own))
     assert set(np.unique(X[:, FEATURES.index("found")])) <= {0.0, 1.0}
     gain = X[:, FEATURES.index("ncc_gain")]
     assert np.all(np.abs(gain) <= 2) and np.all(np.abs(X[:, FEATURES.index("ncc_dis")]) <= 1)
