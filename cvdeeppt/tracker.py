@@ -461,13 +461,51 @@ class _Pyramid:
             return self.levels[i]
 
 
+def _fingerprint(net: torch.nn.Module) -> str:
+    """sha256 of a model's state: every tensor's name, dtype, shape and bytes, in order."""
+    h = hashlib.sha256()
+    for key, value in net.state_dict().items():
+        v = value.detach().cpu().contiguous().reshape(-1)
+        h.update(f"{key}:{v.dtype}:{tuple(value.shape)};".encode())
+        h.update(v.view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+_PACKAGED_FINGERPRINTS: dict[str, tuple[dict, str]] = {}  # packaged name -> (config, fingerprint), as loaded
+_PACKAGED_LOCK = threading.Lock()
+
+
+def packaged_name(net) -> str | None:
+    """The packaged model (a key of :data:`cvdeeppt.weights.WEIGHTS`) whose weights the ``DeepPT``
+    instance ``net`` holds exactly (the same config and tensors, wherever they are), or None: such an
+    instance, as :func:`cvdeeppt.load_pretrained` gives, tracks as that name does."""
+    from .weights import WEIGHTS
+
+    if not isinstance(net, DeepPT):
+        return None
+    with _PACKAGED_LOCK:
+        for name in WEIGHTS:
+            if name not in _PACKAGED_FINGERPRINTS:
+                packaged = load_pretrained(name)
+                _PACKAGED_FINGERPRINTS[name] = (packaged.config, _fingerprint(packaged))
+    mine = None
+    for name, (config, fingerprint) in _PACKAGED_FINGERPRINTS.items():
+        if net.config == config:
+            mine = _fingerprint(net) if mine is None else mine
+            if mine == fingerprint:
+                return name
+    return None
+
+
 class DeepTracker:
     """Dense Deep-PT features per image and pyramid level, batched sparse tracking, detection.
 
     Parameters
     ----------
     model : str or DeepPT
-        Name of packaged weights (``"deeppt"``, or the lighter ``"deeppt_fast"``) or a model instance.
+        Name of packaged weights (``"deeppt"``, or the lighter ``"deeppt_fast"``) or a model instance
+        (one holding exactly a packaged model's weights tracks as that name: its :data:`MODEL_DEFAULTS`
+        and learned DIS selectors; others take :data:`DEFAULTS` and the DIS rules).
     device : None, "cpu", "cuda", "auto" or torch.device
         ``None`` is the CPU; ``"auto"`` takes CUDA when available.
     **options
@@ -479,15 +517,17 @@ class DeepTracker:
 
         _check_model_device(model, device)
         _check_options(options)
-        own = MODEL_DEFAULTS.get(model, {}) if isinstance(model, str) else {}
+        # the packaged model it is: by name, or an instance holding exactly its weights (load_pretrained's)
+        self.name: str | None = model if isinstance(model, str) else packaged_name(model)
+        own = MODEL_DEFAULTS.get(self.name, {})
         self.options = {**DEFAULTS, **own, **options}
         self.options["scales"] = tuple(float(f) for f in self.options["scales"])  # the caller's list stays theirs
         self.device = _resolve_device(device)
         net = load_pretrained(model) if isinstance(model, str) else model
-        # the packaged model's learned deep-vs-DIS choice (dis_select), None for a model instance
-        self.selector: DisSelector | None = load_selector(model) if isinstance(model, str) else None
+        # the packaged model's learned deep-vs-DIS choice (dis_select), None for other weights
+        self.selector: DisSelector | None = load_selector(self.name) if self.name else None
         # ... and its choice of DIS at finest scale 0 (dis_fine)
-        self.fine_selector: DisSelector | None = load_selector(model, fine=True) if isinstance(model, str) else None
+        self.fine_selector: DisSelector | None = load_selector(self.name, fine=True) if self.name else None
         net = net.eval()
         self.net: DeepPT = net.to(self.device)
         # the tower's and the matching's dtype, and the kept feature maps' (half the memory in "mixed")

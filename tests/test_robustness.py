@@ -565,11 +565,9 @@ def test_same_call_twice_gives_identical_outputs_on_cpu():
     b = calcOpticalFlowDeep(PREV, NEXT, PTS, None, **kwargs)  # features from the cache
     cvdeeppt.api.get_tracker().clear_cache()
     c = calcOpticalFlowDeep(PREV, NEXT, PTS, None, **kwargs)  # features computed again
-    # a model instance (the DIS hypothesis by its rules: no learned selector) gives the same on another instance
-    d = calcOpticalFlowDeep(PREV, NEXT, PTS, None, **kwargs, model=cvdeeppt.load_pretrained())
-    e = calcOpticalFlowDeep(PREV, NEXT, PTS, None, **kwargs, model=cvdeeppt.load_pretrained())
-    for first, other in ((a, b), (a, c), (d, e)):
-        for x, y in zip(first, other):
+    d = calcOpticalFlowDeep(PREV, NEXT, PTS, None, **kwargs, model=cvdeeppt.load_pretrained())  # another model
+    for other in (b, c, d):
+        for x, y in zip(a, other):
             np.testing.assert_array_equal(x, y)
     f1 = goodFeaturesToTrackDeep(PREV, 30, 0.01, 3)
     cvdeeppt.api.get_tracker().clear_cache()

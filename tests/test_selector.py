@@ -6,6 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from cvdeeppt import DeepTracker, InputError, WeightsError, load_pretrained
 from cvdeeppt.selector import FEATURES, FINE_SELECTORS, SELECTORS, DisSelector, load_selector
@@ -45,8 +46,13 @@ def test_every_packaged_model_has_a_checked_selector_fitted_for_it(name, fine):
     assert sha256 in card and f"`{file}`" in card
     tracker = DeepTracker(name)
     assert (tracker.fine_selector if fine else tracker.selector).to_json() == sel.to_json()
-    instance = DeepTracker(load_pretrained(name))
-    assert instance.selector is None and instance.fine_selector is None  # a model instance: no packaged choice
+    instance = DeepTracker(load_pretrained(name))  # the packaged weights as an instance: the same choices
+    assert (instance.fine_selector if fine else instance.selector).to_json() == sel.to_json()
+    other = load_pretrained(name)
+    with torch.no_grad():
+        next(other.parameters()).mul_(1.01)
+    tuned = DeepTracker(other)
+    assert tuned.selector is None and tuned.fine_selector is None  # other weights: no packaged choice
 
 
 def test_altered_or_foreign_selector_files_fail_clearly(monkeypatch, tmp_path):

@@ -448,7 +448,13 @@ def test_a_packaged_models_own_defaults_replace_defaults_and_the_callers_options
         assert all(options[k] == own.get(k, v) for k, v in DEFAULTS.items()), name
     assert DeepTracker("deeppt_fast").options["scale_votes"] == MODEL_DEFAULTS["deeppt_fast"]["scale_votes"] != 32
     assert DeepTracker("deeppt_fast", scale_votes=32).options["scale_votes"] == 32
-    assert DeepTracker(load_pretrained("deeppt_fast")).options["scale_votes"] == DEFAULTS["scale_votes"]
+    # an instance of the packaged weights tracks as their name; other weights take DEFAULTS
+    assert DeepTracker(load_pretrained("deeppt_fast")).options["scale_votes"] == MODEL_DEFAULTS["deeppt_fast"][
+        "scale_votes"]
+    other = load_pretrained("deeppt_fast")
+    with torch.no_grad():
+        next(other.parameters()).mul_(1.01)
+    assert DeepTracker(other).options["scale_votes"] == DEFAULTS["scale_votes"]
 
 
 def test_nearest_points_put_each_point_first_then_the_others_nearest_first():
