@@ -475,7 +475,7 @@ _PACKAGED_FINGERPRINTS: dict[str, tuple[dict, str]] = {}  # packaged name -> (co
 _PACKAGED_LOCK = threading.Lock()
 
 
-def packaged_name(net) -> str | None:
+def _packaged_name(net) -> str | None:
     """The packaged model (a key of :data:`cvdeeppt.weights.WEIGHTS`) whose weights the ``DeepPT``
     instance ``net`` holds exactly (the same config and tensors, wherever they are), or None: such an
     instance, as :func:`cvdeeppt.load_pretrained` gives, tracks as that name does."""
@@ -518,7 +518,7 @@ class DeepTracker:
         _check_model_device(model, device)
         _check_options(options)
         # the packaged model it is: by name, or an instance holding exactly its weights (load_pretrained's)
-        self.name: str | None = model if isinstance(model, str) else packaged_name(model)
+        self.name: str | None = model if isinstance(model, str) else _packaged_name(model)
         own = MODEL_DEFAULTS.get(self.name, {})
         self.options = {**DEFAULTS, **own, **options}
         self.options["scales"] = tuple(float(f) for f in self.options["scales"])  # the caller's list stays theirs
