@@ -66,11 +66,8 @@ def _acc(results, name):
 
 @_xfail({
     ("deep", "sintel_final"):
-        "measured deep 77.0/89.7 % (bf16, emulated on an AVX2 CPU), 77.0/89.6 % (mixed; at 3 px 1842 of 2055 "
-        "points, the bar 1869; 1 px met) vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
-    ("deep_fast", "sintel_final"):
-        "measured deep_fast 77.3/90.4 % (bf16, emulated on an AVX2 CPU), 77.5/90.3 % (mixed; at 3 px 1856 of 2055 "
-        "points, the bar 1869; 1 px met) vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
+        "measured deep 79.2/90.9 % (bf16, emulated on an AVX2 CPU), 79.3/90.9 % (mixed; at 3 px 1868 of 2055 "
+        "points in both, the bar 1869; 1 px met) vs KLT-FB 66.7/80.9 % at 1/3 px, target KLT-FB + 10",
 })
 def test_beats_forward_backward_klt_by_10_points(results, method, name):
     a = _acc(results, name)
