@@ -371,10 +371,13 @@ def test_options_reach_every_deep_method_and_run_json(tmp_path, chairs_root):
         runs[name] = (_results(out)["chairs"]["all"], info["deep_options"])
         assert info["model_defaults"] == cvdeeppt.MODEL_DEFAULTS  # (no tuple among their values)
     plain, options = runs["plain"][0], runs["options"][0]
-    assert plain["deep"]["median_epe"] != plain["deep_raw"]["median_epe"]  # the refinement moves points here
-    for k in ("median_epe", "acc1", "acc3", "kept"):
-        assert options["deep"][k] == options["deep_raw"][k], k
-    assert options["deep_fast"]["median_epe"] != plain["deep_fast"]["median_epe"]
+
+    def figures(m):  # (the median point is one DIS places, the same either way, on this fixture)
+        return tuple(m[k] for k in ("median_epe", "acc1", "acc2", "acc3", "kept"))
+
+    assert figures(plain["deep"]) != figures(plain["deep_raw"])  # the refinement moves points here
+    assert figures(options["deep"]) == figures(options["deep_raw"])
+    assert figures(options["deep_fast"]) != figures(plain["deep_fast"])
     assert runs["options"][1] == {"refine": False, "precision": "mixed"} and runs["plain"][1] == {}
     assert methods_mod._DEEP_OPTIONS == {} and methods_mod._ABLATION_TRACKERS == {}
 
