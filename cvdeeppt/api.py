@@ -257,9 +257,11 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         flow takes it where the model's learned selector puts the probability that DIS is the nearer
         over 0.7 (a logistic regression on the patch correlations there and at the tracker's result,
         the matcher's logit, DIS's consistency both ways, both answers' distances from the median
-        motion of the point's 8 nearest found points, status and score; fitted on generated pairs),
-        unless either patch holds a pixel of 250 or more (the tracker's ``dis_check``,
-        ``dis_select``, ``dis_saturation``); its status and err stay.
+        motion of the point's 8 nearest found points, status and score; fitted on generated pairs), or
+        to DIS's position at its finest scale 0 where a second such selector puts that one's
+        probability over 0.7 and over the first's, unless either patch holds a pixel of 250 or more
+        (the tracker's ``dis_check``, ``dis_select``, ``dis_fine``, ``dis_saturation``); its status
+        and err stay.
     status : ndarray
         ``(N, 1)`` uint8: 1 where the point was found (inside the image, its peak inside the search
         window, its tracking score at least 0.5 (the tracker's ``score_threshold``), its patch textured

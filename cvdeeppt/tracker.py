@@ -862,7 +862,8 @@ class DeepTracker:
         agrees) and keep ``found``
         False (a region's resized match and a point ``weak_check`` withdrew stay where they went).
         With ``dis_check``, a point then moves to where OpenCV's DIS dense flow takes it where the
-        packaged model's learned selector prefers it (``dis_select``; without one: where that flow is
+        packaged model's learned selector prefers it (``dis_select``; or DIS's at its finest scale 0,
+        where the second selector prefers that one, ``dis_fine``; without selectors: where that flow is
         consistent both ways and the point's ``win_size`` patch fits better there by ``dis_margin``
         (NCC), or its motion is nearer its found neighbours', ``dis_agree``), unless either patch holds
         saturated pixels (``dis_saturation``); its ``found`` and score stay.
