@@ -3,7 +3,9 @@
 A logistic regression on per-point features (:data:`FEATURES`, computed by the tracker) gives the
 probability that DIS's position is nearer the truth than the tracker's. Its coefficients are fitted on
 generated pairs only (``python -m cvdeeppt.train.selector``) and shipped per packaged model as JSON,
-checked by sha256 like the weights.
+checked by sha256 like the weights. The same command fits selectors for weights you trained
+(``--weights``); :func:`read_selector` reads such a file and ``DeepTracker(..., selectors=...)`` uses it,
+after checking that it was fitted for the weights it is given with.
 """
 from __future__ import annotations
 
@@ -12,12 +14,13 @@ import json
 import math
 from dataclasses import dataclass, field
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 
 from .weights import WeightsError
 
-__all__ = ["FEATURES", "FINE_SELECTORS", "SELECTORS", "DisSelector", "load_selector"]
+__all__ = ["FEATURES", "FINE_SELECTORS", "SELECTORS", "DisSelector", "load_selector", "read_selector"]
 
 #: the features, in order (computed by ``DeepTracker._dis_features``; "tracker" is the tracker's result
 #: before the DIS hypothesis, "DIS" the position DIS's forward flow gives, "neighbours" the median motion
@@ -105,3 +108,14 @@ def load_selector(name: str, fine: bool = False) -> DisSelector | None:
         raise WeightsError(f"selector {name!r}: sha256 of {path} is {digest}, expected {sha256}; "
                            "the file is altered or truncated (reinstall cvdeeppt)")
     return DisSelector.from_json(data.decode("utf-8"), f"selector {name!r} ({path})")
+
+
+def read_selector(path) -> DisSelector:
+    """A selector file of your own (``python -m cvdeeppt.train.selector --weights ...`` writes one):
+    :class:`~cvdeeppt.WeightsError` naming ``path`` when it cannot be read or is not a selector file. No
+    sha256 is checked here; ``DeepTracker(..., selectors=...)`` checks the weights it was fitted for."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise WeightsError(f"selector {str(path)!r}: cannot read it: {exc}") from None
+    return DisSelector.from_json(text, f"selector {str(path)!r}")

@@ -17,7 +17,7 @@ import torch
 
 from . import _opencv
 from .model import RADIUS, RECEPTIVE_FIELD, WINDOW, DeepPT, normalize, subpixel_peak
-from .selector import FEATURES, DisSelector, load_selector
+from .selector import FEATURES, DisSelector, load_selector, read_selector
 from .weights import load_pretrained
 
 __all__ = ["DEFAULTS", "MODEL_DEFAULTS", "DeepTracker", "TrackResult"]
@@ -89,7 +89,8 @@ DEFAULTS = {
                               # decides instead of dis_check's backward test, dis_margin and dis_agree: a point
                               # inside both patches' saturation check moves to DIS's position where the
                               # selector's probability that DIS is nearer the truth exceeds this (0, or a model
-                              # without one: those rules; dis_check 0 still turns the DIS hypothesis off)
+                              # without one, packaged or given as DeepTracker's selectors: those rules;
+                              # dis_check 0 still turns the DIS hypothesis off)
     "dis_fine": 0.7,          # > 0: with dis_select, also DIS at its finest scale 0 (preset MEDIUM otherwise, both
                               # ways), judged by the packaged model's second selector; that position stands where
                               # its probability exceeds this and the first selector's (0: off; a model without
@@ -497,6 +498,48 @@ def _packaged_name(net) -> str | None:
     return None
 
 
+def _own_selectors(selectors, net: DeepPT, name: str | None) -> tuple:
+    """``DeepTracker``'s ``selectors`` argument as ``(first, fine)`` :class:`DisSelector` (``fine`` may be
+    None), each file read and checked: fitted for DIS's preset MEDIUM (the first) and its finest scale 0
+    (the second) and for the weights of ``net`` (the ``weights_fingerprint`` that ``python -m
+    cvdeeppt.train.selector`` records; a packaged model's selector by the ``model_sha256`` of packaged
+    model ``name``). A selector built in code, without either record, is taken as it is."""
+    from .api import InputError, _describe  # here: api imports this module
+    from .weights import WEIGHTS, WeightsError
+
+    expected = "a selector file, a DisSelector, or a (first, fine) pair of them (fine may be None)"
+    items = [selectors] if isinstance(selectors, (str, bytes, DisSelector)) or hasattr(selectors, "__fspath__") \
+        else selectors
+    if not isinstance(items, (list, tuple)) or not 1 <= len(items) <= 2 or items[0] is None:
+        raise InputError(f"selectors: expected {expected}, got {_describe(selectors)}")
+    out, fingerprint = [], None
+    for k, item in enumerate(list(items) + [None] * (2 - len(items))):
+        if item is None or isinstance(item, DisSelector):
+            sel, source = item, "the DisSelector given"
+        elif isinstance(item, str) or hasattr(item, "__fspath__"):
+            sel, source = read_selector(item), repr(str(item))
+        else:
+            raise InputError(f"selectors[{k}]: expected a selector file (str or path) or a DisSelector, "
+                             f"got {_describe(item)}")
+        if sel is not None:
+            prov, want = sel.provenance, (None, 0)[k]
+            if "finest_scale" in prov and prov["finest_scale"] != want:
+                role = ("the first (DIS at preset MEDIUM's finest scale)", "the second (DIS at finest scale 0)")[k]
+                raise WeightsError(f"selectors[{k}]: {source} was fitted for DIS at finest scale "
+                                   f"{prov['finest_scale']}; {role} must be fitted for {want}")
+            if "weights_fingerprint" in prov:
+                fingerprint = _fingerprint(net) if fingerprint is None else fingerprint
+                if prov["weights_fingerprint"] != fingerprint:
+                    raise WeightsError(f"selectors[{k}]: {source} was fitted for other weights (fingerprint "
+                                       f"{prov['weights_fingerprint'][:16]}...), not this model's "
+                                       f"({fingerprint[:16]}...)")
+            elif "model_sha256" in prov and (name is None or WEIGHTS[name][1] != prov["model_sha256"]):
+                raise WeightsError(f"selectors[{k}]: {source} was fitted for packaged model "
+                                   f"{prov.get('model')!r}, not for this model ({name or 'other weights'})")
+        out.append(sel)
+    return tuple(out)
+
+
 class DeepTracker:
     """Dense Deep-PT features per image and pyramid level, batched sparse tracking, detection.
 
@@ -508,11 +551,17 @@ class DeepTracker:
         and learned DIS selectors; others take :data:`DEFAULTS` and the DIS rules).
     device : None, "cpu", "cuda", "auto" or torch.device
         ``None`` is the CPU; ``"auto"`` takes CUDA when available.
+    selectors : None, path, DisSelector, or a (first, fine) pair of them
+        The learned DIS selectors (``dis_select``, and ``dis_fine``'s where a second is given): None, a
+        packaged model's own (none for other weights, which then take the DIS rules); or selector files
+        that ``python -m cvdeeppt.train.selector --weights ...`` fitted for these weights (checked:
+        :class:`~cvdeeppt.WeightsError` where a file was fitted for other weights or the other DIS
+        candidate).
     **options
         Overrides of :data:`DEFAULTS` (and of a packaged model's :data:`MODEL_DEFAULTS`).
     """
 
-    def __init__(self, model="deeppt", device=None, **options) -> None:
+    def __init__(self, model="deeppt", device=None, *, selectors=None, **options) -> None:
         from .api import _check_model_device  # here: api imports this module
 
         _check_model_device(model, device)
@@ -524,10 +573,14 @@ class DeepTracker:
         self.options["scales"] = tuple(float(f) for f in self.options["scales"])  # the caller's list stays theirs
         self.device = _resolve_device(device)
         net = load_pretrained(model) if isinstance(model, str) else model
-        # the packaged model's learned deep-vs-DIS choice (dis_select), None for other weights
-        self.selector: DisSelector | None = load_selector(self.name) if self.name else None
-        # ... and its choice of DIS at finest scale 0 (dis_fine)
-        self.fine_selector: DisSelector | None = load_selector(self.name, fine=True) if self.name else None
+        # the learned deep-vs-DIS choice (dis_select): the caller's, else the packaged model's (None for other
+        # weights); and the choice of DIS at finest scale 0 (dis_fine)
+        self.selector: DisSelector | None = None
+        self.fine_selector: DisSelector | None = None
+        if selectors is not None:
+            self.selector, self.fine_selector = _own_selectors(selectors, net, self.name)
+        elif self.name:
+            self.selector, self.fine_selector = load_selector(self.name), load_selector(self.name, fine=True)
         net = net.eval()
         self.net: DeepPT = net.to(self.device)
         # the tower's and the matching's dtype, and the kept feature maps' (half the memory in "mixed")

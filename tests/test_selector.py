@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from cvdeeppt import DeepTracker, InputError, WeightsError, load_pretrained
-from cvdeeppt.selector import FEATURES, FINE_SELECTORS, SELECTORS, DisSelector, load_selector
+from cvdeeppt.selector import FEATURES, FINE_SELECTORS, SELECTORS, DisSelector, load_selector, read_selector
 from cvdeeppt.train.selector import collect, fit, main
 from cvdeeppt.weights import MODEL_CARDS, WEIGHTS
 from tests.conftest import textured_image
@@ -198,3 +198,56 @@ def test_fit_command_writes_a_selector_the_tracker_reads(tmp_path, capsys):
             main(["--out", str(out), *args])
         assert match in capsys.readouterr().err
 
+
+
+def test_selectors_fitted_for_your_own_weights_are_checked_and_used(tmp_path, capsys, pair):
+    """``--weights``: selectors for weights of your own, which DeepTracker(selectors=...) takes only for
+    those weights and in their own roles."""
+    model = load_pretrained("deeppt_fast")
+    with torch.no_grad():
+        next(model.parameters()).mul_(1.01)  # weights of your own
+    weights = tmp_path / "mine.pt"
+    torch.save({"config": model.config, "state_dict": model.state_dict()}, weights)
+    first, fine = tmp_path / "first.json", tmp_path / "fine.json"
+    for out, extra in ((first, []), (fine, ["--finest-scale", "0"])):
+        main(["--weights", str(weights), "--out", str(out), "--pairs", "1", "--points", "60", "--seed", "5",
+              "--no-progress", *extra])
+        assert "selectors=(FIRST, FINE)" in capsys.readouterr().out
+    prov = json.loads(first.read_text())["provenance"]
+    assert prov["weights"] == str(weights) and prov["model"] is None
+    assert prov["model_sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
+    mine = load_pretrained(path=weights)
+    tracker = DeepTracker(mine, selectors=(str(first), fine))
+    assert tracker.selector.to_json() == first.read_text() and tracker.fine_selector.to_json() == fine.read_text()
+    assert DeepTracker(mine, selectors=first).fine_selector is None  # one file: the first candidate alone
+    assert DeepTracker(mine).selector is None  # none given: the rules, as before
+    prev, nxt = pair
+    p = np.random.default_rng(3).uniform((20, 20), (880, 220), (100, 2)).astype(np.float32)
+    p_in = p.copy()
+    # the files decide as the same selectors set on a tracker by hand do
+    by_hand = DeepTracker(mine)
+    by_hand.selector, by_hand.fine_selector = read_selector(first), read_selector(fine)
+    a = tracker.track(prev, nxt, p)
+    np.testing.assert_array_equal(p, p_in)
+    np.testing.assert_array_equal(a.points, by_hand.track(prev, nxt, p).points)
+    # the packaged weights (a name or an instance), or the roles swapped: refused, naming the argument
+    for model_, sels, match in (("deeppt_fast", (first,), r"selectors\[0\]: .* fitted for other weights"),
+                                (mine, (fine, first), r"selectors\[0\]: .* finest scale 0; the first"),
+                                (mine, (first, first), r"selectors\[1\]: .* finest scale None; the second")):
+        with pytest.raises(WeightsError, match=match):
+            DeepTracker(model_, selectors=sels)
+    # a packaged selector is taken for its own model only
+    packaged = load_selector("deeppt_fast")
+    assert DeepTracker("deeppt_fast", selectors=packaged).selector is packaged
+    with pytest.raises(WeightsError, match="fitted for packaged model 'deeppt_fast', not for this model"):
+        DeepTracker(mine, selectors=packaged)
+    for bad, match in ((3, r"selectors: expected a selector file"), ((), "selectors: expected"),
+                       ((first, fine, fine), "selectors: expected"), ((first, 7), r"selectors\[1\]: expected"),
+                       ((None, fine), "selectors: expected")):
+        with pytest.raises(InputError, match=match):
+            DeepTracker(mine, selectors=bad)
+    with pytest.raises(WeightsError, match="cannot read"):
+        DeepTracker(mine, selectors=tmp_path / "missing.json")
+    with pytest.raises(SystemExit):
+        main(["--weights", str(tmp_path / "missing.pt"), "--out", str(first)])
+    assert "--weights" in capsys.readouterr().err

@@ -7,6 +7,12 @@ with the benchmark's KLT parameters. Per point it records the selector's feature
 regression on the standardised features learns whether DIS's position is the nearer (errors capped at
 ``--cap`` px; each point weighted by how much nearer, plus ``--floor``). It writes the JSON file the
 tracker loads (its provenance inside) and prints its sha256 for :data:`cvdeeppt.selector.SELECTORS`.
+
+``--weights FILE`` fits them for weights you trained (``python -m cvdeeppt.train``'s ``deeppt.pt``) instead
+of a packaged model: run it twice (the second time with ``--finest-scale 0``) and give both files to
+``cvdeeppt.DeepTracker(model, selectors=(first, fine))`` or to ``python -m compare --weights FILE
+--selector FIRST --selector FINE``. Every file records the fingerprint of the weights it was fitted
+for, which the tracker checks.
 """
 from __future__ import annotations
 
@@ -23,8 +29,8 @@ import torch
 from tqdm import tqdm
 
 from ..selector import DisSelector
-from ..tracker import DeepTracker
-from ..weights import WEIGHTS
+from ..tracker import DeepTracker, _fingerprint
+from ..weights import WEIGHTS, WeightsError, load_pretrained
 
 __all__ = ["collect", "fit"]
 
@@ -80,7 +86,10 @@ def fit(X: np.ndarray, e_track: np.ndarray, e_dis: np.ndarray, cap: float = 3.0,
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m cvdeeppt.train.selector", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", default="deeppt", choices=sorted(WEIGHTS), help="packaged model (default deeppt)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--model", default=None, choices=sorted(WEIGHTS), help="packaged model (default deeppt)")
+    which.add_argument("--weights", metavar="FILE", default=None,
+                       help="a weights file of your own (python -m cvdeeppt.train's deeppt.pt) instead of --model")
     p.add_argument("--out", required=True, help="JSON file to write (cvdeeppt/weights/dis_select_MODEL.json)")
     p.add_argument("--pairs", type=int, default=64, help="generated pairs (default 64)")
     p.add_argument("--seed", type=int, default=11, help="their seed (default 11; the embedded benchmark uses 0)")
@@ -100,7 +109,18 @@ def main(argv=None) -> None:
         if not np.isfinite(getattr(args, name)) or getattr(args, name) < 0:
             p.error(f"argument --{name}: expected a finite number >= 0, got {getattr(args, name)}")
     t0 = time.perf_counter()
-    tracker = DeepTracker(args.model, dis_check=0.0)
+    if args.weights is not None:
+        try:
+            data = Path(args.weights).read_bytes()
+            weights_sha256 = hashlib.sha256(data).hexdigest()
+            # checked against the digest just taken, so the file loaded is the file recorded
+            model = load_pretrained(path=args.weights, sha256=weights_sha256)
+        except (OSError, WeightsError) as exc:
+            p.error(f"argument --weights: {exc}")
+    else:
+        args.model = args.model or "deeppt"
+        model, weights_sha256 = args.model, WEIGHTS[args.model][1]
+    tracker = DeepTracker(model, dis_check=0.0)
     X, e_track, e_dis = collect(tracker, args.pairs, args.seed, args.points, progress=not args.no_progress,
                                 finest=args.finest_scale)
     sel = fit(X, e_track, e_dis, args.cap, args.floor, args.l2)
@@ -108,7 +128,8 @@ def main(argv=None) -> None:
     err = np.where(moved, e_dis, e_track)
     provenance = {
         "command": "python -m cvdeeppt.train.selector " + " ".join(sys.argv[1:] if argv is None else argv),
-        "model": args.model, "model_sha256": WEIGHTS[args.model][1], "finest_scale": args.finest_scale,
+        "model": args.model, "weights": args.weights, "model_sha256": weights_sha256,
+        "weights_fingerprint": _fingerprint(tracker.net), "finest_scale": args.finest_scale,
         "pairs": args.pairs, "seed": args.seed,
         "points": int(len(X)), "cap": args.cap, "floor": args.floor, "l2": args.l2,
         "seconds": round(time.perf_counter() - t0, 1), "precision": tracker.options["precision"],
@@ -129,6 +150,9 @@ def main(argv=None) -> None:
           f" / {provenance['train_within_3px']['chosen']:.3f}")
     print(f"selector written to {out} (sha256 {hashlib.sha256(text.encode('utf-8')).hexdigest()}, "
           f"{provenance['seconds']} s)")
+    if args.weights is not None:
+        print("use it with these weights: cvdeeppt.DeepTracker(model, selectors=(FIRST, FINE)), the first fitted "
+              "without --finest-scale, the second with --finest-scale 0")
 
 
 if __name__ == "__main__":
