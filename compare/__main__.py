@@ -76,6 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", metavar="FILE", default=None,
                    help="Deep-PT weights file (deeppt.pt from python -m cvdeeppt.train) for deep and its variants, "
                         "not deep_fast (default: the packaged weights)")
+    p.add_argument("--selector", metavar="FILE", action="append", default=[],
+                   help="with --weights: a learned DIS selector file fitted for those weights (python -m "
+                        "cvdeeppt.train.selector --weights FILE); twice: the first, then the finest-scale-0 one "
+                        "(default: none, the DIS rules)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="a Deep-PT tracker option (cvdeeppt.DEFAULTS) for deep, deep_fast and the variants, which keep "
                         "their own change; may be given several times (e.g. klt_hypothesis=true, fb_check=0, "
@@ -176,6 +180,13 @@ def _run(args, argv) -> int:
         except ValueError as e:
             _log.error("%s", e)
             return 2
+    if args.selector and args.weights is None:
+        _log.error("--selector: selector files are for weights of your own; give --weights FILE too")
+        return 2
+    if len(args.selector) > 2:
+        _log.error("--selector: expected at most 2 files (the first, the finest-scale-0 one), got %d",
+                   len(args.selector))
+        return 2
     points = args.points or (DEFAULT_POINTS if given else DEFAULT_POINTS_EMBEDDED)
     weights = None
     if options:
@@ -192,11 +203,11 @@ def _run(args, argv) -> int:
                      args.weights)
     if runs_deep:
         try:
-            weights = set_deep_weights(args.weights)
+            weights = set_deep_weights(args.weights, args.selector)
         except MethodUnavailable:
             weights = None  # load_methods reports it
-        except Exception as e:  # a file that is not a Deep-PT weights file: say so, run nothing
-            _log.error("--weights %s: %s", args.weights, e)
+        except Exception as e:  # a file that is not a Deep-PT weights file (or selector for it): say so, run nothing
+            _log.error("--weights %s%s: %s", args.weights, "".join(f" --selector {f}" for f in args.selector), e)
             if options:
                 set_deep_options(None)  # later callers of compare.methods get the defaults
             return 2

@@ -184,7 +184,9 @@ def track_deep_fast(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Resu
 
 def _call_deep(prev: np.ndarray, next: np.ndarray, pts: np.ndarray, model, name: str) -> Result:
     fn = _import_deep()
-    if _DEEP_OPTIONS:  # options reach the tracker through DeepTracker, which calcOpticalFlowDeep runs with defaults
+    if _DEEP_OPTIONS or (name == "deep" and _DEEP_MODEL["selectors"] is not None):
+        # options (and a weights file's selectors) reach the tracker through DeepTracker, which
+        # calcOpticalFlowDeep runs with defaults
         return _track_with(name, model, {}, prev, next, pts)
     pts = _check_pts(pts)
     g0, g1 = to_gray(prev), to_gray(next)
@@ -202,31 +204,43 @@ _ABLATIONS = {"deep_raw": dict(refine=False), "deep_init": dict(keep_initial=Tru
 # the DeepTracker of each method run through one (the variants; deep and deep_fast while options are set)
 _ABLATION_TRACKERS: Dict[str, object] = {}
 # the weights of deep and its variants: the packaged ones, or a file given to set_deep_weights
-_DEEP_MODEL: Dict[str, object] = {"model": "deeppt", "path": None, "sha256": None}
+_DEEP_MODEL: Dict[str, object] = {"model": "deeppt", "path": None, "sha256": None, "selectors": None}
 # DeepTracker options (cvdeeppt.DEFAULTS overrides) of every Deep-PT method, see set_deep_options
 _DEEP_OPTIONS: Dict[str, object] = {}
 
 
-def set_deep_weights(path: Optional[str]) -> Dict[str, Optional[str]]:
+def set_deep_weights(path: Optional[str], selectors: Sequence[str] = ()) -> Dict[str, object]:
     """Use the weights file ``path`` (written by ``python -m cvdeeppt.train``) for ``deep`` and its
-    variants; ``None``: the packaged weights. Returns ``{"path", "sha256"}`` of what is used.
+    variants, with the learned DIS selector files ``selectors`` (first, and optionally fine: see
+    ``python -m cvdeeppt.train.selector --weights``; none: the DIS rules); ``None``: the packaged weights
+    (and their own selectors). Returns ``{"path", "sha256", "selectors"}`` of what is used (``selectors``:
+    ``[{"path", "sha256"}]`` per file).
 
-    Raises ``cvdeeppt.WeightsError`` for a file that is not a Deep-PT weights file, and
-    :class:`MethodUnavailable` when cvdeeppt does not import.
+    Raises ``cvdeeppt.WeightsError`` for a file that is not a Deep-PT weights file or a selector fitted
+    for other weights, ``ValueError`` for selectors without weights, and :class:`MethodUnavailable`
+    when cvdeeppt does not import.
     """
     _import_deep()
     import hashlib
 
+    from cvdeeppt.tracker import _own_selectors
     from cvdeeppt.weights import WEIGHTS, load_pretrained
 
+    selectors = [str(s) for s in selectors]
     if path is None:
-        _DEEP_MODEL.update(model="deeppt", path=None, sha256=WEIGHTS["deeppt"][1])
+        if selectors:
+            raise ValueError("selector files are for weights of your own: give them with a weights file")
+        _DEEP_MODEL.update(model="deeppt", path=None, sha256=WEIGHTS["deeppt"][1], selectors=None)
     else:
         digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
         # checked against the digest just taken, so the file loaded is the file recorded
-        _DEEP_MODEL.update(model=load_pretrained(path=path, sha256=digest), path=str(path), sha256=digest)
+        model = load_pretrained(path=path, sha256=digest)
+        # read and checked against these weights here, so a wrong file stops the run before it starts
+        checked = _own_selectors(tuple(selectors), model, None) if selectors else None
+        _DEEP_MODEL.update(model=model, path=str(path), sha256=digest, selectors=checked)
     _ABLATION_TRACKERS.clear()
-    return {"path": _DEEP_MODEL["path"], "sha256": _DEEP_MODEL["sha256"]}
+    return {"path": _DEEP_MODEL["path"], "sha256": _DEEP_MODEL["sha256"],
+            "selectors": [{"path": f, "sha256": hashlib.sha256(Path(f).read_bytes()).hexdigest()} for f in selectors]}
 
 
 def set_deep_options(options: Optional[Dict[str, object]]) -> Dict[str, object]:
@@ -308,7 +322,8 @@ def _track_with(name: str, model, changes: Dict[str, object], prev: np.ndarray, 
     import cvdeeppt
 
     if name not in _ABLATION_TRACKERS:
-        _ABLATION_TRACKERS[name] = cvdeeppt.DeepTracker(model, **{**_DEEP_OPTIONS, **changes})
+        own = _DEEP_MODEL["selectors"] if model is _DEEP_MODEL["model"] else None  # deep and its variants
+        _ABLATION_TRACKERS[name] = cvdeeppt.DeepTracker(model, selectors=own, **{**_DEEP_OPTIONS, **changes})
     tracker = _ABLATION_TRACKERS[name]
     pts = _check_pts(pts)
     g0, g1 = to_gray(prev), to_gray(next)

@@ -285,7 +285,8 @@ def test_weights_file_is_used_and_recorded(tmp_path, chairs_root):
         assert main(["--chairs", str(chairs_root), "--methods", "deep,deep_own", "--points", "40",
                      "--out", str(out), "--no-progress"] + extra) == 0
         runs[name] = (_results(out)["chairs"]["all"], json.loads((out / "run.json").read_text())["deep_weights"])
-    assert runs["same"][1] == {"path": str(same), "sha256": hashlib.sha256(same.read_bytes()).hexdigest()}
+    assert runs["same"][1] == {"path": str(same), "sha256": hashlib.sha256(same.read_bytes()).hexdigest(),
+                               "selectors": []}
     assert runs["packaged"][1]["path"] is None
     from compare.methods import _DEEP_MODEL
 
@@ -305,6 +306,36 @@ def test_weights_leave_deep_fast_alone_and_run_json_records_its_sha(tmp_path, ch
     run = json.loads((out / "run.json").read_text())
     assert run["deep_fast_weights"] == {"path": None, "sha256": WEIGHTS["deeppt_fast"][1]}
     assert run["deep_weights"] is None and run["methods"] == ["deep_fast"]
+
+
+def test_selectors_for_your_own_weights_reach_deep_and_run_json(tmp_path, chairs_root, capsys):
+    import hashlib
+
+    from cvdeeppt.train.selector import main as fit_selector
+    from cvdeeppt.weights import load_pretrained
+
+    model = load_pretrained()
+    with torch.no_grad():
+        next(model.parameters()).mul_(1.01)
+    weights, first, fine = tmp_path / "mine.pt", tmp_path / "first.json", tmp_path / "fine.json"
+    torch.save({"config": model.config, "state_dict": model.state_dict()}, weights)
+    for out, extra in ((first, []), (fine, ["--finest-scale", "0"])):
+        fit_selector(["--weights", str(weights), "--out", str(out), "--pairs", "1", "--points", "40", "--no-progress",
+                      *extra])
+    common = ["--chairs", str(chairs_root), "--methods", "deep,deep_own", "--points", "40", "--no-progress"]
+    out = tmp_path / "with"
+    assert main(common + ["--out", str(out), "--weights", str(weights), "--selector", str(first),
+                          "--selector", str(fine)]) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["deep_weights"]["selectors"] == [{"path": str(f), "sha256": hashlib.sha256(f.read_bytes()).hexdigest()}
+                                                for f in (first, fine)]
+    assert methods_mod._DEEP_MODEL["selectors"] is None  # the run gave the packaged weights back
+    capsys.readouterr()
+    for extra, match in ((["--selector", str(first)], "give --weights FILE too"),
+                         (["--weights", str(weights)] + ["--selector", str(first)] * 3, "at most 2"),
+                         (["--weights", str(tmp_path / "mine.pt"), "--selector", str(fine)], "finest scale 0")):
+        assert main(common + ["--out", str(tmp_path / "bad")] + extra) == 2
+        assert match in capsys.readouterr().err
 
 
 def test_bad_weights_file_names_the_argument(tmp_path, chairs_root, capsys):
