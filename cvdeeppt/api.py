@@ -33,7 +33,7 @@ _INSTANCE_TRACKERS = 4  # trackers kept for models passed as instances (a fresh 
 
 def get_tracker(model="deeppt", device=None) -> DeepTracker:
     """The shared :class:`~cvdeeppt.tracker.DeepTracker` for ``(model, device)`` (built once; for models
-    passed as instances, the last four are kept).
+    passed as instances, the last four are kept); a ``DeepTracker`` given as ``model`` is itself.
 
     Raises
     ------
@@ -41,6 +41,8 @@ def get_tracker(model="deeppt", device=None) -> DeepTracker:
         For an unknown ``model`` name, an unknown ``device``, or ``"cuda"`` where CUDA is not available.
     """
     _check_model_device(model, device)
+    if isinstance(model, DeepTracker):
+        return model
     key = (model if isinstance(model, str) else id(model), str(device))
     with _trackers_lock:
         tracker = _trackers.get(key)
@@ -55,18 +57,25 @@ def get_tracker(model="deeppt", device=None) -> DeepTracker:
     return tracker
 
 
-def _check_model_device(model, device) -> None:
-    """``model``: a packaged weights name or a DeepPT; ``device``: None, "auto", or a usable device."""
+def _check_model_device(model, device, trackers: bool = True) -> None:
+    """``model``: a packaged weights name, a DeepPT or (``trackers``) a DeepTracker; ``device``: None,
+    "auto", or a usable device (None with a DeepTracker, which has its own)."""
     import torch
 
     from .model import DeepPT
     from .weights import WEIGHTS
 
+    kinds = "a DeepPT or DeepTracker instance" if trackers else "a DeepPT instance"
     if isinstance(model, str):
         if model not in WEIGHTS:
-            raise InputError(f"model: expected one of {sorted(WEIGHTS)} or a DeepPT instance, got {model!r}")
+            raise InputError(f"model: expected one of {sorted(WEIGHTS)} or {kinds}, got {model!r}")
+    elif trackers and isinstance(model, DeepTracker):
+        if device is not None:
+            raise InputError(f"device: expected None with a DeepTracker as model (it runs on its own device, "
+                             f"{model.device}), got {_describe(device)}")
+        return
     elif not isinstance(model, DeepPT):
-        raise InputError(f"model: expected one of {sorted(WEIGHTS)} or a DeepPT instance, got {_describe(model)}")
+        raise InputError(f"model: expected one of {sorted(WEIGHTS)} or {kinds}, got {_describe(model)}")
     if device is None or (isinstance(device, str) and device == "auto"):
         return
     if not isinstance(device, (str, torch.device)):
@@ -238,11 +247,15 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     minEigThreshold : float
         Finite. As cv2: a point whose ``winSize`` patch has a minimum-eigenvalue measure below it gets
         status 0. Also passed to the Lucas-Kanade refinement.
-    model : str or DeepPT
+    model : str, DeepPT or DeepTracker
         Packaged weights to use: ``"deeppt"`` (default) or the lighter, faster ``"deeppt_fast"``
-        (see :data:`cvdeeppt.weights.WEIGHTS`), or a model instance.
+        (see :data:`cvdeeppt.weights.WEIGHTS`), or a model instance; or a
+        :class:`~cvdeeppt.DeepTracker`, which tracks with its own options (``DeepTracker("deeppt",
+        dis_fine=0)``) and selectors (``DeepTracker(mine, selectors=...)``). What is said below of the
+        options is what the defaults do.
     device : None, "cpu", "cuda" or "auto"
-        Where the network runs; ``None`` is the CPU.
+        Where the network runs; ``None`` is the CPU (and must be None with a ``DeepTracker``, which
+        runs on its own device).
 
     Returns
     -------

@@ -173,7 +173,7 @@ def track(args: argparse.Namespace) -> int:
     from .pipeline import PointTracker
     from .weights import WEIGHTS, WeightsError
 
-    if args.model not in WEIGHTS:  # checked here: the library's message also offers DeepPT instances
+    if args.model not in WEIGHTS:  # checked here: the library's message also offers DeepPT and DeepTracker instances
         return _fail(f"--model: expected one of {sorted(WEIGHTS)}, got {args.model!r}", 2)
 
     if not args.scale > 0:

@@ -109,10 +109,12 @@ class PointTracker:
         ``method="klt"``.
     block_size : int
         ``blockSize`` of ``cv2.goodFeaturesToTrack`` (lk_track's 7); unused by the deep detector.
-    model : str
-        Packaged weights for Deep-PT (``"deeppt"`` or the lighter ``"deeppt_fast"``).
+    model : str, DeepPT or DeepTracker
+        Packaged weights for Deep-PT (``"deeppt"`` or the lighter ``"deeppt_fast"``), a model instance,
+        or a :class:`~cvdeeppt.DeepTracker` with its own options (as for
+        :func:`~cvdeeppt.calcOpticalFlowDeep`).
     device : None, "cpu", "cuda" or "auto"
-        Where the network runs.
+        Where the network runs (None with a ``DeepTracker``).
 
     Examples
     --------

@@ -182,10 +182,12 @@ class SparseDeepOpticalFlow:
             ``cv2.OPTFLOW_USE_INITIAL_FLOW`` and/or ``cv2.OPTFLOW_LK_GET_MIN_EIGENVALS``.
         minEigThreshold : float
             Below this KLT measure the refinement is skipped.
-        model : str
-            Packaged weights (``"deeppt"`` or the lighter ``"deeppt_fast"``).
+        model : str, DeepPT or DeepTracker
+            Packaged weights (``"deeppt"`` or the lighter ``"deeppt_fast"``), a model instance, or a
+            :class:`~cvdeeppt.DeepTracker` with its own options, as for
+            :func:`~cvdeeppt.calcOpticalFlowDeep`.
         device : None, "cpu", "cuda" or "auto"
-            Where the network runs.
+            Where the network runs (None with a ``DeepTracker``).
 
         Raises
         ------

@@ -564,7 +564,7 @@ class DeepTracker:
     def __init__(self, model="deeppt", device=None, *, selectors=None, **options) -> None:
         from .api import _check_model_device  # here: api imports this module
 
-        _check_model_device(model, device)
+        _check_model_device(model, device, trackers=False)
         _check_options(options)
         # the packaged model it is: by name, or an instance holding exactly its weights (load_pretrained's)
         self.name: str | None = model if isinstance(model, str) else _packaged_name(model)

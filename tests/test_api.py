@@ -213,3 +213,29 @@ def test_read_only_and_non_contiguous_inputs(pair):
     b = calcOpticalFlowDeep(prev, nxt, pts.copy())
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
+
+
+def test_a_deep_tracker_as_model_brings_its_options(pair):
+    """model= a DeepTracker: every entry point tracks (and detects) with that tracker, options and all."""
+    prev, nxt = pair
+    pts = np.random.default_rng(4).uniform((10, 10), (150, 110), (60, 1, 2)).astype(np.float32)
+    tracker = cvdeeppt.DeepTracker("deeppt_fast", dis_check=0.0)  # an option the defaults do not have
+    got, st, err = calcOpticalFlowDeep(prev, nxt, pts, None, winSize=(15, 15), maxLevel=2, model=tracker)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)  # cv2's default, as calcOpticalFlowDeep's
+    r = tracker.track(prev, nxt, pts.reshape(-1, 2), None, 2, (15, 15), crit)
+    np.testing.assert_array_equal(got.reshape(-1, 2), r.points)
+    np.testing.assert_array_equal(st.ravel(), r.found.astype(np.uint8))
+    assert got.shape == pts.shape and err.dtype == np.float32
+    assert cvdeeppt.api.get_tracker(tracker) is tracker
+    flow = cvdeeppt.SparseDeepOpticalFlow.create((15, 15), 2, model=tracker)
+    np.testing.assert_array_equal(flow.calc(prev, nxt, pts, None)[0], got)
+    np.testing.assert_array_equal(goodFeaturesToTrackDeep(prev, 50, 0.01, 3, model=cvdeeppt.DeepTracker("deeppt")),
+                                  goodFeaturesToTrackDeep(prev, 50, 0.01, 3))
+    seq = cvdeeppt.PointTracker(model=tracker)
+    seq.update(prev)
+    assert len(seq.update(nxt)) > 0
+    # a tracker has its own device; and a tracker is not a model for another tracker
+    with pytest.raises(InputError, match=r"device: expected None with a DeepTracker as model .* got str 'cpu'"):
+        calcOpticalFlowDeep(prev, nxt, pts, model=tracker, device="cpu")
+    with pytest.raises(InputError, match=r"model: expected one of .* or a DeepPT instance, got DeepTracker"):
+        cvdeeppt.DeepTracker(tracker)

@@ -597,8 +597,10 @@ def test_point_tracker_runs_are_identical():
 # -- other entry points: model, device, the tracker's parameters ---------------------------------------
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"model": "nope"}, r"model: expected one of \['deeppt', 'deeppt_fast'\] or a DeepPT instance, got 'nope'"),
-    ({"model": 3}, r"model: expected one of \['deeppt', 'deeppt_fast'\] or a DeepPT instance, got int 3"),
+    ({"model": "nope"},
+     r"model: expected one of \['deeppt', 'deeppt_fast'\] or a DeepPT or DeepTracker instance, got 'nope'"),
+    ({"model": 3},
+     r"model: expected one of \['deeppt', 'deeppt_fast'\] or a DeepPT or DeepTracker instance, got int 3"),
     ({"device": "tpu0"}, r"device: expected None, 'auto', 'cpu' or 'cuda', got 'tpu0'"),
     ({"device": 0.5}, r"device: expected None, 'auto', 'cpu' or 'cuda', got float 0.5"),
     pytest.param({"device": "cuda"}, r"device: expected a device that is available here \(CUDA is not\)",
