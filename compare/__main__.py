@@ -199,8 +199,8 @@ def _run(args, argv) -> int:
             return 2
     runs_deep = any(m.startswith("deep") and m not in PACKAGED_MODELS for m in args.methods)  # what --weights changes
     if args.weights is not None and not runs_deep:
-        _log.warning("--weights %s: neither deep nor a variant of it among --methods, so it is not used",
-                     args.weights)
+        _log.warning("--weights %s%s: neither deep nor a variant of it among --methods, so it is not used",
+                     args.weights, " (and --selector)" if args.selector else "")
     if runs_deep:
         try:
             weights = set_deep_weights(args.weights, args.selector)

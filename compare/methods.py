@@ -214,7 +214,8 @@ def set_deep_weights(path: Optional[str], selectors: Sequence[str] = ()) -> Dict
     variants, with the learned DIS selector files ``selectors`` (first, and optionally fine: see
     ``python -m cvdeeppt.train.selector --weights``; none: the DIS rules); ``None``: the packaged weights
     (and their own selectors). Returns ``{"path", "sha256", "selectors"}`` of what is used (``selectors``:
-    ``[{"path", "sha256"}]`` per file).
+    ``[{"path", "sha256"}]`` per file; None where none is given: packaged weights, or a copy of them, use
+    their own, other weights the DIS rules).
 
     Raises ``cvdeeppt.WeightsError`` for a file that is not a Deep-PT weights file or a selector fitted
     for other weights, ``ValueError`` for selectors without weights, and :class:`MethodUnavailable`
@@ -223,7 +224,7 @@ def set_deep_weights(path: Optional[str], selectors: Sequence[str] = ()) -> Dict
     _import_deep()
     import hashlib
 
-    from cvdeeppt.tracker import _own_selectors
+    from cvdeeppt.tracker import _own_selectors, _packaged_name
     from cvdeeppt.weights import WEIGHTS, load_pretrained
 
     selectors = [str(s) for s in selectors]
@@ -236,11 +237,12 @@ def set_deep_weights(path: Optional[str], selectors: Sequence[str] = ()) -> Dict
         # checked against the digest just taken, so the file loaded is the file recorded
         model = load_pretrained(path=path, sha256=digest)
         # read and checked against these weights here, so a wrong file stops the run before it starts
-        checked = _own_selectors(tuple(selectors), model, None) if selectors else None
+        checked = _own_selectors(tuple(selectors), model, _packaged_name(model)) if selectors else None
         _DEEP_MODEL.update(model=model, path=str(path), sha256=digest, selectors=checked)
     _ABLATION_TRACKERS.clear()
     return {"path": _DEEP_MODEL["path"], "sha256": _DEEP_MODEL["sha256"],
-            "selectors": [{"path": f, "sha256": hashlib.sha256(Path(f).read_bytes()).hexdigest()} for f in selectors]}
+            "selectors": [{"path": f, "sha256": hashlib.sha256(Path(f).read_bytes()).hexdigest()} for f in selectors]
+            if selectors else None}
 
 
 def set_deep_options(options: Optional[Dict[str, object]]) -> Dict[str, object]:

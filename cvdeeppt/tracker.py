@@ -92,9 +92,9 @@ DEFAULTS = {
                               # without one, packaged or given as DeepTracker's selectors: those rules;
                               # dis_check 0 still turns the DIS hypothesis off)
     "dis_fine": 0.7,          # > 0: with dis_select, also DIS at its finest scale 0 (preset MEDIUM otherwise, both
-                              # ways), judged by the packaged model's second selector; that position stands where
-                              # its probability exceeds this and the first selector's (0: off; a model without
-                              # one: off)
+                              # ways), judged by the model's second selector (packaged, or given as DeepTracker's
+                              # selectors); that position stands where its probability exceeds this and the first
+                              # selector's (0: off; a model without one: off)
     "refine": True,           # final Lucas-Kanade step seeded by the deep estimate
     "refine_levels": 2,       # pyramid levels of that Lucas-Kanade step (cv2's maxLevel)
     "refine_norm": 1.0,       # > 0: it runs on images normalised to local mean 0 and contrast 1 (Gaussian
@@ -503,7 +503,8 @@ def _own_selectors(selectors, net: DeepPT, name: str | None) -> tuple:
     None), each file read and checked: fitted for DIS's preset MEDIUM (the first) and its finest scale 0
     (the second) and for the weights of ``net`` (the ``weights_fingerprint`` that ``python -m
     cvdeeppt.train.selector`` records; a packaged model's selector by the ``model_sha256`` of packaged
-    model ``name``). A selector built in code, without either record, is taken as it is."""
+    model ``name``); a file must hold one of the two. A ``DisSelector`` built in code, without either
+    record, is taken as it is."""
     from .api import InputError, _describe  # here: api imports this module
     from .weights import WEIGHTS, WeightsError
 
@@ -514,19 +515,27 @@ def _own_selectors(selectors, net: DeepPT, name: str | None) -> tuple:
         raise InputError(f"selectors: expected {expected}, got {_describe(selectors)}")
     out, fingerprint = [], None
     for k, item in enumerate(list(items) + [None] * (2 - len(items))):
+        from_file = isinstance(item, str) or hasattr(item, "__fspath__")
         if item is None or isinstance(item, DisSelector):
             sel, source = item, "the DisSelector given"
-        elif isinstance(item, str) or hasattr(item, "__fspath__"):
+        elif from_file:
             sel, source = read_selector(item), repr(str(item))
         else:
             raise InputError(f"selectors[{k}]: expected a selector file (str or path) or a DisSelector, "
                              f"got {_describe(item)}")
         if sel is not None:
             prov, want = sel.provenance, (None, 0)[k]
+            if not isinstance(prov, dict) or not isinstance(prov.get("weights_fingerprint", ""), str):
+                raise WeightsError(f"selectors[{k}]: {source} has no readable provenance (a dict with the "
+                                   "weights_fingerprint string python -m cvdeeppt.train.selector records)")
+            if from_file and "weights_fingerprint" not in prov and "model_sha256" not in prov:
+                raise WeightsError(f"selectors[{k}]: {source} does not record the weights it was fitted for "
+                                   "(python -m cvdeeppt.train.selector --weights writes that)")
             if "finest_scale" in prov and prov["finest_scale"] != want:
-                role = ("the first (DIS at preset MEDIUM's finest scale)", "the second (DIS at finest scale 0)")[k]
+                role = ("the first (fitted without --finest-scale: DIS at preset MEDIUM)",
+                        "the second (fitted with --finest-scale 0)")[k]
                 raise WeightsError(f"selectors[{k}]: {source} was fitted for DIS at finest scale "
-                                   f"{prov['finest_scale']}; {role} must be fitted for {want}")
+                                   f"{prov['finest_scale']}; it is given as {role}")
             if "weights_fingerprint" in prov:
                 fingerprint = _fingerprint(net) if fingerprint is None else fingerprint
                 if prov["weights_fingerprint"] != fingerprint:

@@ -229,8 +229,9 @@ def test_a_deep_tracker_as_model_brings_its_options(pair):
     assert cvdeeppt.api.get_tracker(tracker) is tracker
     flow = cvdeeppt.SparseDeepOpticalFlow.create((15, 15), 2, model=tracker)
     np.testing.assert_array_equal(flow.calc(prev, nxt, pts, None)[0], got)
-    np.testing.assert_array_equal(goodFeaturesToTrackDeep(prev, 50, 0.01, 3, model=cvdeeppt.DeepTracker("deeppt")),
-                                  goodFeaturesToTrackDeep(prev, 50, 0.01, 3))
+    fast = goodFeaturesToTrackDeep(prev, 50, 0.01, 3, model=cvdeeppt.DeepTracker("deeppt_fast"))
+    np.testing.assert_array_equal(fast, goodFeaturesToTrackDeep(prev, 50, 0.01, 3, model="deeppt_fast"))
+    assert not np.array_equal(fast, goodFeaturesToTrackDeep(prev, 50, 0.01, 3))  # not the default model's
     seq = cvdeeppt.PointTracker(model=tracker)
     seq.update(prev)
     assert len(seq.update(nxt)) > 0

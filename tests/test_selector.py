@@ -230,10 +230,11 @@ def test_selectors_fitted_for_your_own_weights_are_checked_and_used(tmp_path, ca
     a = tracker.track(prev, nxt, p)
     np.testing.assert_array_equal(p, p_in)
     np.testing.assert_array_equal(a.points, by_hand.track(prev, nxt, p).points)
+    assert (a.points != DeepTracker(mine).track(prev, nxt, p).points).any()  # not the rules' answer
     # the packaged weights (a name or an instance), or the roles swapped: refused, naming the argument
     for model_, sels, match in (("deeppt_fast", (first,), r"selectors\[0\]: .* fitted for other weights"),
-                                (mine, (fine, first), r"selectors\[0\]: .* finest scale 0; the first"),
-                                (mine, (first, first), r"selectors\[1\]: .* finest scale None; the second")):
+                                (mine, (fine, first), r"selectors\[0\]: .* finest scale 0; it is given as the fir"),
+                                (mine, (first, first), r"selectors\[1\]: .* scale None; it is given as the sec")):
         with pytest.raises(WeightsError, match=match):
             DeepTracker(model_, selectors=sels)
     # a packaged selector is taken for its own model only
@@ -248,6 +249,14 @@ def test_selectors_fitted_for_your_own_weights_are_checked_and_used(tmp_path, ca
             DeepTracker(mine, selectors=bad)
     with pytest.raises(WeightsError, match="cannot read"):
         DeepTracker(mine, selectors=tmp_path / "missing.json")
+    # a file that does not say which weights it was fitted for, or whose provenance is not readable
+    blob = json.loads(first.read_text())
+    for provenance, match in (({}, "does not record the weights"), (None, "no readable provenance"),
+                              ({"weights_fingerprint": 7}, "no readable provenance")):
+        odd = tmp_path / "odd.json"
+        odd.write_text(json.dumps({**blob, "provenance": provenance}))
+        with pytest.raises(WeightsError, match=match):
+            DeepTracker(mine, selectors=odd)
     with pytest.raises(SystemExit):
         main(["--weights", str(tmp_path / "missing.pt"), "--out", str(first)])
     assert "--weights" in capsys.readouterr().err

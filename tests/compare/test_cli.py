@@ -286,7 +286,7 @@ def test_weights_file_is_used_and_recorded(tmp_path, chairs_root):
                      "--out", str(out), "--no-progress"] + extra) == 0
         runs[name] = (_results(out)["chairs"]["all"], json.loads((out / "run.json").read_text())["deep_weights"])
     assert runs["same"][1] == {"path": str(same), "sha256": hashlib.sha256(same.read_bytes()).hexdigest(),
-                               "selectors": []}
+                               "selectors": None}
     assert runs["packaged"][1]["path"] is None
     from compare.methods import _DEEP_MODEL
 
@@ -308,7 +308,7 @@ def test_weights_leave_deep_fast_alone_and_run_json_records_its_sha(tmp_path, ch
     assert run["deep_weights"] is None and run["methods"] == ["deep_fast"]
 
 
-def test_selectors_for_your_own_weights_reach_deep_and_run_json(tmp_path, chairs_root, capsys):
+def test_selectors_for_your_own_weights_reach_deep_and_run_json(tmp_path, chairs_root, capsys, monkeypatch):
     import hashlib
 
     from cvdeeppt.train.selector import main as fit_selector
@@ -324,8 +324,29 @@ def test_selectors_for_your_own_weights_reach_deep_and_run_json(tmp_path, chairs
                       *extra])
     common = ["--chairs", str(chairs_root), "--methods", "deep,deep_own", "--points", "40", "--no-progress"]
     out = tmp_path / "with"
-    assert main(common + ["--out", str(out), "--weights", str(weights), "--selector", str(first),
-                          "--selector", str(fine)]) == 0
+    import cvdeeppt
+
+    built, tracker_class = [], cvdeeppt.DeepTracker
+
+    class Spy(tracker_class):  # records what each method's tracker is built with
+        def __init__(self, model, *args, **kw):
+            super().__init__(model, *args, **kw)
+            built.append((model, self.selector, self.fine_selector))
+
+    monkeypatch.setattr(cvdeeppt, "DeepTracker", Spy)
+    assert main(common[:3] + ["deep,deep_own,deep_fast"] + common[4:] + [
+        "--out", str(out), "--weights", str(weights), "--selector", str(first), "--selector", str(fine)]) == 0
+    monkeypatch.setattr(cvdeeppt, "DeepTracker", tracker_class)
+    # deep and its variant track with the files' selectors, deep_fast with its own packaged ones
+    mine = [(s1, s2) for m, s1, s2 in built if not isinstance(m, str)]
+    assert len(mine) == 2 and all(s1.to_json() == first.read_text() and s2.to_json() == fine.read_text()
+                                  for s1, s2 in mine)
+    # ... and deep_fast as it runs without them
+    alone = tmp_path / "fast"
+    assert main(common[:3] + ["deep_fast"] + common[4:] + ["--out", str(alone)]) == 0
+    assert _results(out)["chairs"]["all"]["deep_fast"]["acc1"] == _results(alone)["chairs"]["all"]["deep_fast"]["acc1"]
+    assert _results(out)["chairs"]["all"]["deep_fast"]["median_epe"] == \
+        _results(alone)["chairs"]["all"]["deep_fast"]["median_epe"]
     run = json.loads((out / "run.json").read_text())
     assert run["deep_weights"]["selectors"] == [{"path": str(f), "sha256": hashlib.sha256(f.read_bytes()).hexdigest()}
                                                 for f in (first, fine)]
