@@ -598,6 +598,23 @@ class DeepTracker:
         self._cache: OrderedDict[str, _Pyramid] = OrderedDict()
         self._cache_lock = threading.Lock()
         self._scratch = threading.local()  # per-thread reusable buffers (see _window_buffer)
+        self._own_selectors_given = selectors is not None
+
+    def __repr__(self) -> str:
+        """The model, the device, the precision it resolved to and the options that differ from the
+        model's defaults, e.g. ``DeepTracker('deeppt_fast', device='cpu', precision='auto' (float32,
+        maps float16), dis_fine=0)``."""
+        model = repr(self.name) if self.name else "DeepPT({}) (own weights)".format(
+            ", ".join(f"{k}={v}" for k, v in self.net.config.items()))
+        base = {**DEFAULTS, **MODEL_DEFAULTS.get(self.name, {})}
+        base["scales"] = tuple(float(f) for f in base["scales"])
+        changed = [f"{k}={v!r}" for k, v in self.options.items() if k != "precision" and v != base[k]]
+        kept = str(self.store_dtype).replace("torch.", "")
+        dtype = str(self.dtype).replace("torch.", "") + (f", maps {kept}" if self.store_dtype != self.dtype else "")
+        parts = [model, f"device={str(self.device)!r}", f"precision={self.options['precision']!r} ({dtype})"]
+        if self._own_selectors_given:
+            parts.append("selectors=(given)")
+        return "DeepTracker(" + ", ".join(parts + changed) + ")"
 
     # -- features --------------------------------------------------------------------------------
     def pyramid(self, gray: np.ndarray) -> _Pyramid:

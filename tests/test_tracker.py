@@ -456,6 +456,21 @@ def test_a_packaged_models_own_defaults_replace_defaults_and_the_callers_options
         next(other.parameters()).mul_(1.01)
     assert DeepTracker(other).options["scale_votes"] == DEFAULTS["scale_votes"]
 
+def test_repr_names_the_model_device_precision_and_only_the_changed_options():
+    plain = "DeepTracker('deeppt', device='cpu', precision='fp32' (float32))"
+    assert repr(DeepTracker("deeppt", precision="fp32")) == plain
+    r = repr(DeepTracker("deeppt_fast", precision="mixed", dis_fine=0, scales=[0.7, 1.4]))
+    assert r.startswith("DeepTracker('deeppt_fast', device='cpu', precision='mixed' (float32, maps float16), "), r
+    assert "dis_fine=0" in r and "scales=(0.7, 1.4)" in r
+    # the model's own default (deeppt_fast's scale_votes 64) is no change; DEFAULTS' value for it is one
+    assert "scale_votes" not in repr(DeepTracker("deeppt_fast"))
+    assert "scale_votes=32" in repr(DeepTracker("deeppt_fast", scale_votes=32))
+    other = load_pretrained("deeppt_fast")
+    with torch.no_grad():
+        next(other.parameters()).mul_(1.01)
+    assert repr(DeepTracker(other)).startswith("DeepTracker(DeepPT(channels=16, out_channels=32) (own weights), ")
+
+
 
 def test_nearest_points_put_each_point_first_then_the_others_nearest_first():
     tracker = DeepTracker()
