@@ -24,6 +24,8 @@ import numpy as np
 __all__ = ["main"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
+#: the highest --fps taken (the same bound as for a source's own frame rate; FFmpeg's writers refuse far higher)
+_MAX_FPS = 1000.0
 _FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "XVID"}
 
 
@@ -76,7 +78,7 @@ class _Source:
             self.count = n if n > 0 else None
         if self._cap is not None:
             fps = self._cap.get(cv2.CAP_PROP_FPS)
-            self.fps = fps if fps and np.isfinite(fps) and 0 < fps < 1000 else None
+            self.fps = fps if fps and np.isfinite(fps) and 0 < fps < _MAX_FPS else None
 
     def frames(self):
         """Yield frames; raises :class:`InputEndedEarly` for an unreadable image in a folder."""
@@ -142,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, default=1.0, metavar="S",
                    help="resize frames by S before tracking (output at that size too; default 1)")
     p.add_argument("--trail", type=int, default=10, metavar="N", help="positions drawn per path (default 10)")
-    p.add_argument("--fps", type=float, default=None, help="output frame rate (default: the input's, or 25)")
+    p.add_argument("--fps", type=float, default=None,
+                   help="output frame rate, > 0 and at most 1000 (default: the input's, or 25)")
     p.add_argument("--model", default="deeppt",
                    help="packaged weights for --method deep: deeppt (default) or the lighter deeppt_fast")
     p.add_argument("--device", default=None, help="cpu, cuda or auto (default cpu)")
@@ -176,8 +179,10 @@ def track(args: argparse.Namespace) -> int:
     if args.model not in WEIGHTS:  # checked here: the library's message also offers DeepPT and DeepTracker instances
         return _fail(f"--model: expected one of {sorted(WEIGHTS)}, got {args.model!r}", 2)
 
-    if not args.scale > 0:
-        return _fail(f"--scale: expected a number > 0, got {args.scale}", 2)
+    if not 0 < args.scale < float("inf"):
+        return _fail(f"--scale: expected a finite number > 0, got {args.scale}", 2)
+    if args.fps is not None and not 0 < args.fps <= _MAX_FPS:  # (nan fails both)
+        return _fail(f"--fps: expected a frame rate > 0 and at most {_MAX_FPS:g}, got {args.fps}", 2)
     for flag, value in (("--max-frames", args.max_frames), ("--trail", args.trail), ("--threads", args.threads)):
         if value is not None and value < 1:
             return _fail(f"{flag}: expected an integer >= 1, got {value}", 2)
@@ -212,7 +217,13 @@ def track(args: argparse.Namespace) -> int:
             return _fail(f"cannot read INPUT '{args.input}': no frame could be decoded from the {source.kind}", 2)
         except InputEndedEarly as exc:
             return _fail(f"cannot read INPUT '{args.input}': {exc}", 2)
-        first = _resize(first, args.scale)
+        try:
+            first = _resize(first, args.scale)
+        except (cv2.error, MemoryError, OverflowError) as exc:
+            h, w = first.shape[:2]
+            return _fail(f"--scale: {args.scale:g} would make the {w}x{h} frames {w * args.scale:.4g}x"
+                         f"{h * args.scale:.4g} px, which OpenCV cannot resize them to ({type(exc).__name__}: "
+                         f"{str(exc).strip().splitlines()[-1][:200]})", 2)
         if args.csv:
             try:
                 csv_file = open(args.csv, "w", newline="", encoding="utf-8")
@@ -225,10 +236,13 @@ def track(args: argparse.Namespace) -> int:
             fourcc = cv2.VideoWriter_fourcc(*_FOURCC.get(suffix, "mp4v"))
             fps = args.fps or source.fps or 25.0
             h, w = first.shape[:2]
+            folder = Path(args.out).parent
+            if not folder.is_dir():
+                return _fail(f"cannot write --out '{args.out}': no folder '{folder}'", 2)
             writer = cv2.VideoWriter(args.out, fourcc, fps, (w, h), True)
             if not writer.isOpened():
                 return _fail(f"cannot write --out '{args.out}': OpenCV has no writer for '{suffix or args.out}' "
-                             f"here (try .avi or .mp4)", 2)
+                             f"at {w}x{h} px and {fps:g} fps here (try .avi or .mp4)", 2)
         total = source.count if args.max_frames is None else min(source.count or args.max_frames, args.max_frames)
         bar = _progress(total, not args.no_progress)
         frame = first

@@ -133,7 +133,8 @@ def test_unusable_input_exits_2_naming_the_path(tmp_path, capsys, make, match):
 
 def test_unwritable_output_and_bad_arguments(folder, tmp_path, capsys):
     assert cli.main(["track", str(folder), "--out", str(tmp_path / "no" / "dir" / "a.mp4")] + SMALL) == 2
-    assert "a.mp4" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "a.mp4" in err and f"no folder '{tmp_path / 'no' / 'dir'}'" in err, err
     assert cli.main(["track", str(folder), "--csv", str(tmp_path / "no" / "t.csv")] + SMALL) == 2
     assert "t.csv" in capsys.readouterr().err
     assert cli.main(["track", str(folder), "--max-points", "0", "--no-progress"]) == 2
@@ -144,6 +145,18 @@ def test_unwritable_output_and_bad_arguments(folder, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main(["track", str(folder), "--method", "sift"])
     assert exc.value.code == 2
+
+
+@pytest.mark.parametrize("flag,value", [("--fps", "inf"), ("--fps", "0"), ("--fps", "nan"), ("--fps", "-5"),
+                                        ("--fps", "1e9"), ("--scale", "inf"), ("--scale", "nan"), ("--scale", "1e6"),
+                                        ("--scale", "1e300")])
+def test_unusable_frame_rate_or_scale_exits_2_naming_the_flag(folder, tmp_path, capsys, flag, value):
+    # --fps inf used to hang in OpenCV's FFmpeg writer, --scale inf / 1e6 to end in a traceback
+    out = tmp_path / "a.mp4"
+    assert cli.main(["track", str(folder), "--out", str(out), flag, value, "--method", "klt"] + SMALL) == 2
+    err = capsys.readouterr().err
+    assert f"error: {flag}: " in err and "Traceback" not in err, err
+    assert not out.exists()
 
 
 def test_interrupt_leaves_valid_partial_output(folder, tmp_path, monkeypatch, capsys):
