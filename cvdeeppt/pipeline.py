@@ -274,7 +274,10 @@ class PointTracker:
         if want <= 0:
             return
         mask = np.full(gray.shape, 255, np.uint8)
-        radius = int(np.ceil(self.min_distance))
+        # beyond the image's diagonal every distance is the same (one point per image, a circle over all of
+        # it), and cv2 cannot take more: a radius past C int and cv2.goodFeaturesToTrack's grid crash on it
+        reach = min(self.min_distance, float(np.ceil(np.hypot(*gray.shape[:2]))) + 1.0)
+        radius = int(np.ceil(reach))
         if radius > 0:
             for x, y in np.rint(self._pts).astype(int):
                 cv2.circle(mask, (int(x), int(y)), radius, 0, -1)
@@ -282,7 +285,7 @@ class PointTracker:
             found = api.goodFeaturesToTrackDeep(gray, want, self.quality_level, self.min_distance, mask=mask,
                                                 model=self.model, device=self.device)
         else:
-            found = opencv_function("goodFeaturesToTrack")(gray, want, self.quality_level, self.min_distance,
+            found = opencv_function("goodFeaturesToTrack")(gray, want, self.quality_level, reach,
                                                           mask=mask, blockSize=self.block_size)
         if found is None:
             return

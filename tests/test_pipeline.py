@@ -91,6 +91,27 @@ def test_redetection_keeps_min_distance_and_max_points(short):
     assert len(tracker.lost) >= 0 and redetected > 0
 
 
+def test_a_min_distance_beyond_the_image_keeps_one_point_per_detection(short):
+    """Past the diagonal every distance is the same; cv2.goodFeaturesToTrack crashed the process on 3e9 (the
+    klt detector) and cv2.circle refused the radius of the mask around live points (both detectors). In a
+    child process, so that a crash fails this test alone."""
+    import subprocess
+    import sys
+
+    code = ("import numpy as np; from cvdeeppt import PointTracker; from tests.sequence import make_sequence\n"
+            "s = make_sequence(4, 120, 160, seed=3, motion=0.6, highlights=0)\n"
+            "for method in ('klt', 'deep'):\n"
+            "    for d in (3e9, 1e300):\n"
+            "        t = PointTracker(max_points=50, min_points=50, min_distance=d, method=method,\n"
+            "                         model='deeppt_fast')\n"
+            "        print(method, d, [len(t.update(f)) for f in s.frames])\n")
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=root)
+    assert run.returncode == 0, run.stderr[-2000:]
+    lines = run.stdout.split("\n")[:4]
+    assert all(line.endswith("[1, 1, 1, 1]") for line in lines), run.stdout
+
+
 def test_no_redetection_while_enough_points(short):
     tracker = PointTracker(max_points=50, min_points=5, method="klt", lk_params=LK_TRACK_PARAMS)
     ids0 = set(tracker.update(short.frames[0]).ids)
