@@ -1,21 +1,42 @@
 """cvdeeppt: the Deep-PT sparse point tracker as an OpenCV drop-in (setuptools)."""
+import os
+import site
+import sysconfig
 from importlib import metadata
 
 from setuptools import find_packages, setup
+
+OPENCV_DISTRIBUTIONS = ("opencv-python", "opencv-contrib-python", "opencv-python-headless",
+                        "opencv-contrib-python-headless")
+
+
+def _target_site_dirs() -> list[str]:
+    """The site-packages of the interpreter that runs this file, and its user site where there is one.
+
+    pip builds in an isolated environment by default: this interpreter, with its own site-packages taken off
+    ``sys.path``, so ``importlib.metadata`` alone would never see what is installed where the wheel goes.
+    """
+    dirs = [sysconfig.get_paths()[k] for k in ("purelib", "platlib")]
+    try:
+        dirs.append(site.getusersitepackages())
+    except AttributeError:  # (a virtualenv's own site module may lack it)
+        pass
+    return [d for d in dict.fromkeys(dirs) if d and os.path.isdir(d)]
 
 
 def _opencv_requirement() -> list[str]:
     """opencv-contrib-python-headless, unless another OpenCV wheel already provides ``cv2``.
 
     Two OpenCV distributions in one environment overwrite each other's ``cv2`` package, so an
-    existing one is kept.
+    existing one is kept: found on ``sys.path`` or in the target environment's site directories.
     """
-    for dist in ("opencv-python", "opencv-contrib-python", "opencv-python-headless",
-                 "opencv-contrib-python-headless"):
+    dirs = _target_site_dirs()
+    for dist in OPENCV_DISTRIBUTIONS:
         try:
             metadata.version(dist)
         except metadata.PackageNotFoundError:
-            continue
+            if not any(True for _ in metadata.distributions(name=dist, path=dirs)):
+                continue
         return [f"{dist}>=4.5"]
     return ["opencv-contrib-python-headless>=4.5"]
 
