@@ -24,7 +24,7 @@ from .benchmark import evaluate, load_methods
 from .datasets import DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, write_default
 from .methods import (DEFAULT_METHODS, LK_PARAMS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable,
                       options_json, parse_deep_options, set_deep_options, set_deep_weights)
-from .report import markdown_tables, write_outputs
+from .report import NO_PLOTS, markdown_tables, plots_available, write_outputs
 
 __all__ = ["main", "build_parser", "DEFAULT_POINTS", "DEFAULT_POINTS_EMBEDDED"]
 
@@ -234,6 +234,8 @@ def _run_with(args, argv, t0, given, points, weights, options) -> int:
     if not methods:
         _log.error("no method can run (%s)", "; ".join(unavailable.values()))
         return 1
+    if not plots_available():  # said before the run, not after it
+        _log.warning("%s; the tables, results.json and report.md are written as usual", NO_PLOTS)
     with tempfile.TemporaryDirectory(prefix="compare_default_") as tmp:
         if given:
             datasets = _read_all(args)

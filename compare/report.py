@@ -269,8 +269,22 @@ def draw_qualitative(q: Qualitative, path: Path | str, correct_px: float = CORRE
     return True
 
 
+def plots_available() -> bool:
+    """Whether matplotlib (the ``compare`` extra) is installed: the accuracy and time plots need it."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+#: what report.md says where the plots were left out
+NO_PLOTS = 'no plots: matplotlib is not installed (`pip install "cvdeeppt[compare]"`)'
+
+
 def write_outputs(results: Sequence[DatasetResult], run_info: Dict, out: Path | str) -> Dict[str, Path]:
-    """Write ``results.json``, ``run.json``, ``report.md`` and the PNG plots into ``out``.
+    """Write ``results.json``, ``run.json``, ``report.md`` and the PNG plots into ``out`` (the accuracy and
+    time plots only where :func:`plots_available`).
 
     Returns
     -------
@@ -282,16 +296,17 @@ def write_outputs(results: Sequence[DatasetResult], run_info: Dict, out: Path | 
     files = {"results": out / "results.json", "run": out / "run.json", "report": out / "report.md"}
     write_json(results_dict(results), files["results"])
     write_json(run_info, files["run"])
+    plots = plots_available()
     for r in results:
         p = out / f"accuracy_{r.name}.png"
-        if plot_accuracy(r, p):
+        if plots and plot_accuracy(r, p):
             files[f"accuracy_{r.name}"] = p
         if r.qualitative is not None:
             p = out / f"qualitative_{r.name}.png"
             if draw_qualitative(r.qualitative, p):
                 files[f"qualitative_{r.name}"] = p
     p = out / "seconds.png"
-    if plot_seconds(results, p):
+    if plots and plot_seconds(results, p):
         files["seconds"] = p
     md = ["# compare: Deep-PT against classical trackers", ""]
     md += [f"Command: `{run_info.get('command', 'python -m compare')}`", ""]
@@ -320,5 +335,7 @@ def write_outputs(results: Sequence[DatasetResult], run_info: Dict, out: Path | 
     pngs = [p.name for k, p in files.items() if p.suffix == ".png"]
     if pngs:
         md += ["## Plots", ""] + [f"![{n}]({n})" for n in pngs] + [""]
+    if not plots:
+        md += ["## Plots", "", "No" + NO_PLOTS[2:] + ".", ""]
     files["report"].write_text("\n".join(md))
     return files

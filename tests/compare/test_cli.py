@@ -84,6 +84,20 @@ def test_bad_paths_are_reported_and_the_run_goes_on(tmp_path, chairs_root, capsy
     assert res["chairs"]["all"]["klt"]["acc1"] > 0.8  # pure shifts of a smooth texture
 
 
+def test_without_matplotlib_the_run_says_so_first_and_writes_all_but_the_plots(tmp_path, chairs_root, capsys,
+                                                                                 monkeypatch):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib raises ImportError
+    out = tmp_path / "res"
+    assert main(["--chairs", str(chairs_root), "--methods", "klt", "--points", "30", "--out", str(out),
+                 "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert "no plots: matplotlib is not installed" in captured.err and "| klt |" in captured.out
+    names = {p.name for p in out.iterdir()}
+    assert {"results.json", "run.json", "report.md"} <= names  # (the qualitative image is OpenCV's own drawing)
+    assert not [n for n in names if n.startswith(("accuracy_", "seconds"))], names
+    assert "No plots: matplotlib is not installed" in (out / "report.md").read_text()
+
+
 def test_nothing_readable_exits_nonzero(tmp_path, capsys):
     assert main(["--kitti", str(tmp_path / "nope"), "--methods", "klt", "--out", str(tmp_path / "o"),
                  "--no-progress"]) == 1
