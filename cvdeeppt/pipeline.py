@@ -102,7 +102,8 @@ class PointTracker:
     lk_params : dict, optional
         Keyword arguments for the flow function (``winSize``, ``maxLevel``, ``criteria``, ``flags``,
         ``minEigThreshold``), as lk_track's ``lk_params``, checked here as the function checks them
-        (``flags`` without ``OPTFLOW_USE_INITIAL_FLOW``). Default: the functions' own defaults.
+        (``flags`` without ``OPTFLOW_USE_INITIAL_FLOW`` or ``OPTFLOW_LK_GET_MIN_EIGENVALS``, which would turn
+        the scores into eigenvalues). Default: the functions' own defaults.
     detector : None, "deep" or "cv2"
         Which detector re-initialises: ``goodFeaturesToTrackDeep`` or OpenCV's
         ``cv2.goodFeaturesToTrack``. ``None``: ``"deep"`` for ``method="deep"``, ``"cv2"`` for
@@ -191,7 +192,10 @@ class PointTracker:
 
     def paths(self, length: int | None = None) -> list[np.ndarray]:
         """Each live track's recent path for drawing: ``(n_i, 2)`` float32 (x, y), oldest first,
-        at most ``length`` positions (all that are kept when ``None``); in the order of :attr:`tracks`."""
+        at most ``length`` (an int >= 1) positions (all that are kept when ``None``); in the order of
+        :attr:`tracks`."""
+        if length is not None:
+            length = api._int("length", length, 1)
         out = []
         for i in self._ids:
             h = self._hist[int(i)]
@@ -314,7 +318,7 @@ _LK_KEYS = ("winSize", "maxLevel", "criteria", "flags", "minEigThreshold")
 def _lk_params(params: dict) -> dict:
     """Check ``lk_params`` once, when the tracker is made (not at the second frame): the known keys,
     each value as :func:`~cvdeeppt.calcOpticalFlowDeep` checks it; no ``OPTFLOW_USE_INITIAL_FLOW``
-    (the tracker has no guesses to give). Returns the checked values, ``maxLevel`` capped at 31 (the
+    (the tracker has no guesses to give) or ``OPTFLOW_LK_GET_MIN_EIGENVALS`` (the scores come from err). Returns the checked values, ``maxLevel`` capped at 31 (the
     same pyramid; OpenCV's KLT fails to allocate larger ones)."""
     unknown = sorted(str(k) for k in params if k not in _LK_KEYS)
     if unknown:
@@ -331,6 +335,9 @@ def _lk_params(params: dict) -> dict:
         if out["flags"] & cv2.OPTFLOW_USE_INITIAL_FLOW:
             raise InputError(f"lk_params: expected flags without OPTFLOW_USE_INITIAL_FLOW (PointTracker has no "
                              f"initial guesses), got {out['flags']}")
+        if out["flags"] & cv2.OPTFLOW_LK_GET_MIN_EIGENVALS:
+            raise InputError(f"lk_params: expected flags without OPTFLOW_LK_GET_MIN_EIGENVALS (the tracks' scores "
+                             f"come from err, which that flag turns into a minimum eigenvalue), got {out['flags']}")
     if "minEigThreshold" in params:
         out["minEigThreshold"] = api._min_eig(params["minEigThreshold"])
     return out

@@ -52,6 +52,11 @@ def test_ids_ages_scores_and_history(short):
         np.testing.assert_allclose(entries[-1][1:3], tracks.points[tracks.ids == i][0])
     paths = tracker.paths(5)
     assert len(paths) == len(tracks) and all(p.shape[1] == 2 and len(p) <= 5 for p in paths)
+    assert [len(p) for p in tracker.paths(np.int64(1))] == [1] * len(tracks)
+    assert [len(p) for p in tracker.paths()] == [len(hist[int(i)]) for i in tracks.ids]
+    for bad in (0, -1, 2.5, "a", True):
+        with pytest.raises(InputError, match="length: expected an int"):
+            tracker.paths(bad)
 
 
 def test_lost_points_are_reported_once_and_removed(short):
@@ -157,7 +162,9 @@ def test_bad_frames_and_parameters(short):
     for kwargs, match in [(dict(max_points=0), "max_points"), (dict(min_points=600), "min_points"),
                           (dict(method="sift"), "method"), (dict(detector="orb"), "detector"),
                           (dict(quality_level=0), "quality_level"), (dict(lk_params=[1]), "lk_params"),
-                          (dict(fb_threshold=-1), "fb_threshold"), (dict(history=-2), "history")]:
+                          (dict(fb_threshold=-1), "fb_threshold"), (dict(history=-2), "history"),
+                          (dict(lk_params=dict(flags=cv2.OPTFLOW_USE_INITIAL_FLOW)), "OPTFLOW_USE_INITIAL_FLOW"),
+                          (dict(lk_params=dict(flags=cv2.OPTFLOW_LK_GET_MIN_EIGENVALS)), "the tracks' scores")]:
         with pytest.raises(InputError, match=match):
             PointTracker(**kwargs)
 
