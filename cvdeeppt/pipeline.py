@@ -318,8 +318,9 @@ _LK_KEYS = ("winSize", "maxLevel", "criteria", "flags", "minEigThreshold")
 def _lk_params(params: dict) -> dict:
     """Check ``lk_params`` once, when the tracker is made (not at the second frame): the known keys,
     each value as :func:`~cvdeeppt.calcOpticalFlowDeep` checks it; no ``OPTFLOW_USE_INITIAL_FLOW``
-    (the tracker has no guesses to give) or ``OPTFLOW_LK_GET_MIN_EIGENVALS`` (the scores come from err). Returns the checked values, ``maxLevel`` capped at 31 (the
-    same pyramid; OpenCV's KLT fails to allocate larger ones)."""
+    (the tracker has no guesses to give) or ``OPTFLOW_LK_GET_MIN_EIGENVALS`` (the scores come from err).
+    Returns the checked values, ``maxLevel`` capped at 31 (the same pyramid; OpenCV's KLT fails to
+    allocate larger ones)."""
     unknown = sorted(str(k) for k in params if k not in _LK_KEYS)
     if unknown:
         raise InputError(f"lk_params: expected keys among {list(_LK_KEYS)}, got {unknown}")
