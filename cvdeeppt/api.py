@@ -425,7 +425,7 @@ def _select(prob: np.ndarray, max_corners: int, quality: float, min_dist: float,
     order = np.argsort(-prob[ys, xs], kind="stable")
     ys, xs = ys[order], xs[order]
     limit = max_corners if max_corners > 0 else len(xs)
-    if min_dist <= 0:
+    if min_dist <= 1:  # distinct pixels are 1 px apart or more (cv2's rule too; a tiny cell would overflow)
         keep = np.arange(min(limit, len(xs)))
     else:
         keep = _spread(xs, ys, min_dist, limit)
