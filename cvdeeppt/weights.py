@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import hashlib
 import io
+import os
+import pickle
 from importlib import resources
 from pathlib import Path
 
@@ -33,7 +35,7 @@ def weights_path(name: str = "deeppt"):
     if not isinstance(name, str) or name not in WEIGHTS:
         from .api import InputError  # here, not at the top: api imports this module
 
-        raise InputError(f"model: expected one of {sorted(WEIGHTS)}, got {name!r}")
+        raise InputError(f"name: expected one of {sorted(WEIGHTS)}, got {name!r}")
     return resources.files("cvdeeppt") / "weights" / WEIGHTS[name][0]
 
 
@@ -57,21 +59,37 @@ def load_pretrained(name: str = "deeppt", path=None, sha256: str | None = None) 
         is first built on the ``meta`` device and compared with the file's tensors, so a foreign
         config cannot make it allocate more than the file holds.
     InputError
-        For an unknown ``name``.
+        For an unknown ``name``, a ``path`` that is not a path, a ``sha256`` that is not a hex digest.
     """
-    if path is None:
+    from .api import InputError, _describe  # here, not at the top: api imports this module
+
+    packaged = path is None
+    if packaged:
         path = weights_path(name)
         sha256 = sha256 or WEIGHTS[name][1]
+        what = f"packaged weights {name!r} ({path})"
+    elif isinstance(path, (str, bytes)) or hasattr(path, "__fspath__") or hasattr(path, "read_bytes"):
+        what = f"weights file {str(path) if hasattr(path, 'read_bytes') else os.fsdecode(path)!r}"
+    else:
+        raise InputError(f"path: expected a path (str or os.PathLike), got {_describe(path)}")
+    if sha256 is not None and not (isinstance(sha256, str) and len(sha256) == 64
+                                   and all(c in "0123456789abcdef" for c in sha256.lower())):
+        raise InputError(f"sha256: expected a hex digest of 64 characters, got {_describe(sha256)}")
     try:
-        data = path.read_bytes() if hasattr(path, "read_bytes") else Path(path).read_bytes()
+        data = path.read_bytes() if hasattr(path, "read_bytes") else Path(os.fsdecode(path)).read_bytes()
     except OSError as exc:
-        raise WeightsError(f"weights {name!r}: cannot read {path}: {exc}") from None
+        raise WeightsError(f"{what}: cannot read it: {exc}") from None
     digest = hashlib.sha256(data).hexdigest()
-    if sha256 is not None and digest != sha256:
-        raise WeightsError(f"weights {name!r}: sha256 of {path} is {digest}, expected {sha256}; "
-                           "the file is altered or truncated (reinstall cvdeeppt)")
+    if sha256 is not None and digest != sha256.lower():
+        altered = packaged and digest != WEIGHTS[name][1]  # (else the digest given names another file)
+        raise WeightsError(f"{what}: sha256 of the file is {digest}, expected {sha256}; " + (
+            "the file is altered or truncated (reinstall cvdeeppt)" if altered else "not the file that digest names"))
     try:
-        blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+        try:
+            blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError:  # (torch's own text would suggest loading it unsafely)
+            raise ValueError("torch.load(weights_only=True) refuses it: it holds objects other than tensors and "
+                             "plain containers, or it is no torch file at all") from None
         config, state = blob["config"], blob["state_dict"]
         with torch.device("meta"):  # the architecture the config asks for, without allocating it
             expected = {k: tuple(v.shape) for k, v in DeepPT(**config).state_dict().items()}
@@ -82,5 +100,5 @@ def load_pretrained(name: str = "deeppt", path=None, sha256: str | None = None) 
         model = DeepPT(**config)
         model.load_state_dict(state, strict=True)
     except Exception as exc:  # noqa: BLE001 - anything the file does wrong: unpickling refused, keys, shapes
-        raise WeightsError(f"weights {name!r}: {path} is not a Deep-PT weights file: {exc}") from None
+        raise WeightsError(f"{what} is not a Deep-PT weights file: {exc}") from None
     return model.eval()

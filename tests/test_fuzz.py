@@ -407,8 +407,10 @@ def weight_files(draw):
         return GOOD[: draw(st.integers(0, len(GOOD) - 1))]
     if kind == "flipped":
         data = bytearray(GOOD)
-        for _ in range(draw(st.integers(1, 4))):
-            data[draw(st.integers(0, len(GOOD) - 1))] ^= 1 << draw(st.integers(0, 7))
+        # distinct (byte, bit) flips: two flips of the same bit would give the packaged file back
+        for pos, bit in draw(st.sets(st.tuples(st.integers(0, len(GOOD) - 1), st.integers(0, 7)), min_size=1,
+                                     max_size=4)):
+            data[pos] ^= 1 << bit
         return bytes(data)
     if kind == "random":
         return draw(st.binary(max_size=4096))
@@ -427,6 +429,6 @@ def test_load_pretrained_on_damaged_files(data, tmp_path_factory):
         with no_hang():
             model = cvdeeppt.load_pretrained(path=path)  # without the digest, the loader's own checks
     except WeightsError as exc:
-        assert "weights 'deeppt'" in str(exc)
+        assert str(exc).startswith(f"weights file {str(path)!r}") and "weights_only=False" not in str(exc), exc
     else:  # a flipped bit inside a tensor still makes a well-formed file of the right architecture
         assert isinstance(model, cvdeeppt.model.DeepPT) and not model.training

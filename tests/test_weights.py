@@ -38,8 +38,10 @@ def test_altered_truncated_and_foreign_files_fail_clearly(tmp_path):
     good = weights_path("deeppt").read_bytes()
     altered = tmp_path / "altered.pt"
     altered.write_bytes(good[:-1] + bytes([good[-1] ^ 1]))
-    with pytest.raises(WeightsError, match="sha256 of .* expected"):
+    with pytest.raises(WeightsError, match="sha256 of the file is .* expected .*; not the file that digest names"):
         load_pretrained(path=altered, sha256=WEIGHTS["deeppt"][1])
+    with pytest.raises(WeightsError, match="; not the file that digest names"):  # the packaged file, another digest
+        load_pretrained("deeppt", sha256=WEIGHTS["deeppt_fast"][1])
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(good[: len(good) // 2])
     with pytest.raises(WeightsError, match="not a Deep-PT weights file"):
@@ -50,8 +52,30 @@ def test_altered_truncated_and_foreign_files_fail_clearly(tmp_path):
         load_pretrained(path=foreign)
     with pytest.raises(WeightsError, match="cannot read"):
         load_pretrained(path=tmp_path / "missing.pt")
-    with pytest.raises(ValueError, match="model: expected one of"):
+    with pytest.raises(ValueError, match="name: expected one of"):
         load_pretrained("nope")
+
+
+class _Foreign:
+    pass
+
+
+def test_refused_pickles_bad_paths_and_digests_say_so_in_our_words(tmp_path):
+    # torch's own message for a refused pickle advises loading with weights_only=False: not passed on
+    other = tmp_path / "other.pt"
+    torch.save({"config": {}, "state_dict": {}, "extra": _Foreign()}, other)
+    not_torch = tmp_path / "clip.mp4"
+    not_torch.write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(64))
+    for path in (other, not_torch):
+        with pytest.raises(WeightsError, match="torch.load\\(weights_only=True\\) refuses it") as exc:
+            load_pretrained(path=path)
+        assert "weights_only=False" not in str(exc.value) and str(path) in str(exc.value)
+    with pytest.raises(cvdeeppt.InputError, match="path: expected a path .*, got int 3"):
+        load_pretrained(path=3)
+    for bad in (5, "abc", "0" * 63):
+        with pytest.raises(cvdeeppt.InputError, match="sha256: expected a hex digest of 64 characters"):
+            load_pretrained(sha256=bad)
+    assert load_pretrained(path=str(weights_path("deeppt")).encode(), sha256=WEIGHTS["deeppt"][1].upper()) is not None
 
 
 def test_no_network_at_import_or_run_time(monkeypatch):
