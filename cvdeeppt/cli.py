@@ -133,8 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="VIDEO", help="annotated video to write (.mp4, .avi, .mkv)")
     p.add_argument("--csv", metavar="CSV", help="tracks to write: frame,track,x,y,score")
     p.add_argument("--max-points", type=int, default=500, metavar="N", help="most live points (default 500)")
-    p.add_argument("--min-points", type=int, default=200, metavar="N",
-                   help="detect again below this many live points (default 200)")
+    p.add_argument("--min-points", type=int, default=None, metavar="N",
+                   help="detect again below this many live points (default: 2/5 of --max-points, 200 for 500)")
     p.add_argument("--method", choices=("deep", "klt"), default="deep", help="tracker (default deep)")
     p.add_argument("--fb-check", action="store_true", help="drop points that fail the forward-backward check")
     p.add_argument("--min-distance", type=float, default=7.0, metavar="PX", help="between points (default 7)")

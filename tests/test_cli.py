@@ -198,6 +198,13 @@ def test_max_frames_and_scale(folder, tmp_path):
     assert len(video) == 3 and video[0].shape == (48, 64, 3)
 
 
+def test_a_small_max_points_needs_no_min_points(folder, tmp_path):
+    table = tmp_path / "t.csv"
+    assert cli.main(["track", str(folder), "--csv", str(table), "--max-points", "30", "--method", "klt",
+                     "--no-progress"]) == 0
+    assert 0 < max(sum(r[0] == f for r in _read_csv(table)) for f in range(3)) <= 30
+
+
 def test_module_entry_point(tmp_path):
     missing = tmp_path / "nothing_here.mp4"
     res = subprocess.run([sys.executable, "-m", "cvdeeppt", "track", str(missing)], capture_output=True,

@@ -169,6 +169,15 @@ def test_bad_frames_and_parameters(short):
             PointTracker(**kwargs)
 
 
+def test_min_points_follows_max_points_unless_given():
+    assert PointTracker(method="klt").min_points == 200  # the paper-loop defaults: 500 and 200
+    assert PointTracker(max_points=50, method="klt").min_points == 20  # (was an error: 200 > 50)
+    assert PointTracker(max_points=1, method="klt").min_points == 0
+    assert PointTracker(max_points=50, min_points=50, method="klt").min_points == 50
+    with pytest.raises(InputError, match=r"min_points: expected an int in \[0, 50\], got 51"):
+        PointTracker(max_points=50, min_points=51)
+
+
 def test_history_length_is_bounded(short):
     tracker = PointTracker(max_points=30, min_points=0, method="klt", history=3, lk_params=LK_TRACK_PARAMS)
     for frame in short.frames[:6]:
