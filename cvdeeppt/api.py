@@ -340,7 +340,8 @@ def _into(buffer, value: np.ndarray) -> np.ndarray:
 
 
 def goodFeaturesToTrackDeep(image, maxCorners, qualityLevel, minDistance, corners=None, mask=None,
-                            blockSize=3, useHarrisDetector=False, k=0.04, *, model="deeppt", device=None):
+                            blockSize=3, useHarrisDetector=False, k=0.04, *, gradientSize=3, model="deeppt",
+                            device=None):
     """Points that Deep-PT will track well; a drop-in for ``cv2.goodFeaturesToTrack``.
 
     The detector head is swept over the image (one trackability value per pixel), local maxima are
@@ -362,8 +363,9 @@ def goodFeaturesToTrackDeep(image, maxCorners, qualityLevel, minDistance, corner
         Kept for cv2's positional order; the result is always a new array.
     mask : ndarray, optional
         ``(H, W)`` or ``(H, W, 1)`` uint8 or bool, the image's size; points only where it is non-zero.
-    blockSize, useHarrisDetector, k : accepted and ignored
-        The learned detector replaces the structure tensor.
+    blockSize, useHarrisDetector, k, gradientSize : accepted and ignored
+        The learned detector replaces the structure tensor (``gradientSize``, keyword only here, is the
+        keyword of cv2's second overload).
     model, device
         As for :func:`calcOpticalFlowDeep`.
 

@@ -50,8 +50,7 @@ def _replacement_flow():
 
 def _replacement_features():
     @functools.wraps(api.goodFeaturesToTrackDeep)
-    def goodFeaturesToTrack(*args, gradientSize=None, **kwargs):
-        # ``gradientSize`` (the second cv2 overload's keyword) has no meaning for the learned detector
+    def goodFeaturesToTrack(*args, **kwargs):
         return api.goodFeaturesToTrackDeep(*args, **kwargs)
 
     goodFeaturesToTrack.__cvdeeppt__ = True

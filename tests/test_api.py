@@ -132,6 +132,9 @@ def test_features_layout_order_and_min_distance():
     prob = cvdeeppt.api.get_tracker().trackability(img)
     strength = prob[pts[:, 1].astype(int), pts[:, 0].astype(int)]
     assert (np.diff(strength) <= 1e-7).all()  # strongest first
+    # the Harris-style arguments of both cv2 overloads (gradientSize: the second's) are taken and change nothing
+    same = goodFeaturesToTrackDeep(img, 50, 0.01, 7, blockSize=5, useHarrisDetector=True, k=0.1, gradientSize=5)
+    np.testing.assert_array_equal(same, out)
 
 
 def test_features_mask_limit_and_blank_image():
