@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import platform
 import shlex
 import sys
@@ -170,6 +171,9 @@ def _run(args, argv) -> int:
     if args.max_level is not None and not 0 <= args.max_level <= 16:
         _log.error("--max-level: expected 0 to 16, got %d", args.max_level)
         return 2
+    if not (np.isfinite(args.max_motion) and args.max_motion > 0):
+        _log.error("--max-motion: expected a finite number of px > 0, got %g", args.max_motion)
+        return 2
     options = {}
     if args.option and not any(m.startswith("deep") for m in args.methods):
         # not read either: the options' kinds come from cvdeeppt, which a classical-only run does not need
@@ -230,6 +234,20 @@ def _run(args, argv) -> int:
 
 
 def _run_with(args, argv, t0, given, points, weights, options) -> int:
+    # the last argument checked, once the others passed (a bad one leaves no folder); made now, so that a
+    # folder that cannot be written ends the run before it starts, not after it
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        _log.error("--out %s: expected a folder, and that is a file", args.out)
+        return 2
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        _log.error("--out %s: cannot make that folder (%s)", args.out, e.strerror or e)
+        return 2
+    if not os.access(out, os.W_OK | os.X_OK):
+        _log.error("--out %s: cannot write into that folder", args.out)
+        return 2
     methods, unavailable = load_methods(args.methods)
     if not methods:
         _log.error("no method can run (%s)", "; ".join(unavailable.values()))
@@ -276,6 +294,9 @@ def _run_with(args, argv, t0, given, points, weights, options) -> int:
     files = write_outputs(results, run_info, args.out)
     print(markdown_tables(results), end="")
     print(f"\nwritten to {Path(args.out)}/: " + ", ".join(sorted(p.name for p in files.values())))
+    if not any(r.metrics and any(r.metrics.values()) for r in results):
+        _log.error("nothing could be evaluated on any dataset (see the warnings above)")
+        return 1
     return 0
 
 

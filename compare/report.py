@@ -284,7 +284,7 @@ NO_PLOTS = 'no plots: matplotlib is not installed (`pip install "cvdeeppt[compar
 
 def write_outputs(results: Sequence[DatasetResult], run_info: Dict, out: Path | str) -> Dict[str, Path]:
     """Write ``results.json``, ``run.json``, ``report.md`` and the PNG plots into ``out`` (the accuracy and
-    time plots only where :func:`plots_available`).
+    time plots only where :func:`plots_available`), removing an earlier run's plots there.
 
     Returns
     -------
@@ -293,6 +293,9 @@ def write_outputs(results: Sequence[DatasetResult], run_info: Dict, out: Path | 
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    for name in ("accuracy_*.png", "qualitative_*.png", "seconds.png"):  # an earlier run's, in the same folder
+        for old in out.glob(name):
+            old.unlink()
     files = {"results": out / "results.json", "run": out / "run.json", "report": out / "report.md"}
     write_json(results_dict(results), files["results"])
     write_json(run_info, files["run"])

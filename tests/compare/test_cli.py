@@ -98,6 +98,36 @@ def test_without_matplotlib_the_run_says_so_first_and_writes_all_but_the_plots(t
     assert "No plots: matplotlib is not installed" in (out / "report.md").read_text()
 
 
+def test_an_unusable_out_or_max_motion_ends_the_run_before_it_starts(tmp_path, chairs_root, capsys, monkeypatch):
+    ran = []
+    monkeypatch.setattr("compare.__main__.evaluate", lambda *a, **k: ran.append(1))
+    afile = tmp_path / "afile.txt"
+    afile.write_text("mine")
+    for args, says in ((["--out", str(afile)], "expected a folder, and that is a file"),
+                       (["--out", str(afile / "sub")], "cannot make that folder"),
+                       (["--max-motion", "nan"], "--max-motion: expected a finite number of px > 0, got nan"),
+                       (["--max-motion", "0"], "--max-motion"), (["--max-motion=-5"], "--max-motion")):
+        argv = ["--chairs", str(chairs_root), "--methods", "klt", "--no-progress"]
+        assert main(argv + (args if "--out" in args else args + ["--out", str(tmp_path / "o")])) == 2, args
+        assert says in capsys.readouterr().err
+    assert not ran and afile.read_text() == "mine" and not (tmp_path / "o").exists()
+
+
+def test_nothing_evaluated_exits_1_and_an_earlier_runs_plots_go(tmp_path, capsys):
+    from .helpers import write_kitti_fixture
+    root = write_kitti_fixture(tmp_path / "kitti")
+    out = tmp_path / "res"
+    assert main(["--kitti", str(root), "--methods", "klt", "--points", "30", "--out", str(out),
+                 "--no-progress"]) == 0
+    assert list(out.glob("accuracy_*.png"))
+    flow = next((root / "training" / "flow_occ").glob("*.png"))
+    flow.write_bytes(b"not a png")  # the only pair's ground truth: unreadable
+    assert main(["--kitti", str(root), "--methods", "klt", "--points", "30", "--out", str(out),
+                 "--no-progress"]) == 1
+    assert "nothing could be evaluated" in capsys.readouterr().err
+    assert not list(out.glob("accuracy_*.png")) and (out / "results.json").exists()
+
+
 def test_nothing_readable_exits_nonzero(tmp_path, capsys):
     assert main(["--kitti", str(tmp_path / "nope"), "--methods", "klt", "--out", str(tmp_path / "o"),
                  "--no-progress"]) == 1
