@@ -329,7 +329,10 @@ def _base_image(kitti: Optional[str]) -> Optional[np.ndarray]:
     paths = sorted(Path(kitti).glob("**/image_2/*_10.png"))
     if not paths:
         raise SystemExit(f"--kitti: no image_2/*_10.png under {kitti}")
-    return cv2.imread(str(paths[0]), cv2.IMREAD_GRAYSCALE)
+    img = cv2.imread(str(paths[0]), cv2.IMREAD_GRAYSCALE)
+    if img is None:  # (not the rendered frames instead, without a word)
+        raise SystemExit(f"--kitti: cannot read {paths[0]} as an image")
+    return img
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -363,6 +366,17 @@ def _main_with_lk(args, options) -> int:
         return 0
     if args.repeats < 1:
         print("--repeats must be at least 1", file=sys.stderr)
+        return 2
+    out = Path(args.out)  # made now: a folder that cannot be written ends the run before it starts
+    try:
+        if out.exists() and not out.is_dir():
+            raise OSError(f"{args.out} is a file")
+        out.mkdir(parents=True, exist_ok=True)
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise OSError("cannot write into it")
+    except OSError as e:
+        print(f"--out {args.out}: expected a folder it can write into ({getattr(e, 'strerror', None) or e})",
+              file=sys.stderr)
         return 2
     if options:
         try:

@@ -132,3 +132,18 @@ def test_bad_lucas_kanade_parameter_names_the_argument(tmp_path, capsys, argv, s
 def test_memory_child_takes_the_lucas_kanade_parameters():
     r = speed._memory((320, 240), 50, "deeppt_fast", "auto", (), ["--win-size", "15", "--max-level", "2"])
     assert r["peak_mb"] >= r["baseline_mb"] > 0 and r["seconds"] > 0
+
+
+def test_an_unusable_out_or_kitti_image_ends_the_run_before_any_timing(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(speed, "_time_sequence", lambda *a, **k: pytest.fail("timed something"))
+    afile = tmp_path / "afile.txt"
+    afile.write_text("mine")
+    for out in (afile, afile / "sub"):
+        assert speed.main(["--quick", "--out", str(out)]) == 2
+        assert f"--out {out}: expected a folder it can write into" in capsys.readouterr().err
+    assert afile.read_text() == "mine"
+    junk = tmp_path / "kitti" / "training" / "image_2" / "000000_10.png"
+    junk.parent.mkdir(parents=True)
+    junk.write_bytes(b"not a png")  # (the rendered frames used to stand in for it, without a word)
+    with pytest.raises(SystemExit, match="--kitti: cannot read .*000000_10.png as an image"):
+        speed.main(["--quick", "--kitti", str(tmp_path / "kitti"), "--out", str(tmp_path / "o")])
