@@ -3,8 +3,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 
-from .loop import TrainConfig, train
+from .loop import SetupError, TrainConfig, train
 
 
 def _triple(kind):
@@ -78,7 +79,15 @@ def main(argv=None) -> None:
     except ValueError as e:  # "field: expected ..., got ...": named as the option
         name, _, reason = str(e).partition(": ")
         p.error(f"argument --{name.replace('_', '-')}: {reason}")
-    path = train(cfg)
+    try:
+        path = train(cfg)
+    except SetupError as e:  # "option: ...": named as the flag
+        name, _, reason = str(e).partition(": ")
+        p.error(f"argument --{name.replace('_', '-')}: {reason}")
+    except KeyboardInterrupt:
+        print(f"interrupted: the checkpoint in {cfg.out} holds the steps done; the same command resumes",
+              file=sys.stderr)
+        raise SystemExit(130) from None
     print(f"weights written to {path}")
 
 

@@ -61,6 +61,7 @@ class TrainConfig:
         for name, lo in (("seed", 0), ("channels", 1), ("out_channels", 1), ("batch_pairs", 2), ("points", 1),
                          ("size", MIN_SIZE), ("workers", 0), ("threads", 0), ("leaves", 0)):
             _check(name, getattr(self, name), lo, None, integer=True)  # batch_pairs 2: stage 2's other pair
+        _check("seed", self.seed, 0, 2 ** 32 - 1, integer=True)  # (torch.manual_seed's and numpy's range)
         _check("sigma", self.sigma, 0.1, RADIUS)  # finer: the Gaussian target underflows to 0/0
         _check("checkpoint_minutes", self.checkpoint_minutes, 0, None, strict=True)
         for name in ("kitti_share", "strong_share", "blur_share", "layer_share", "flow_blur_share", "boundary_share"):
@@ -85,8 +86,9 @@ def _check(name: str, value, lo: float, hi: float | None, integer: bool = False,
     ok = number and math.isfinite(value) and (value > lo if strict else value >= lo) and (hi is None or value <= hi)
     if not ok:
         kind = "an integer" if integer else "a finite number"
-        bound = f"over {lo:g}" if strict else f"at least {lo:g}"
-        span = bound if hi is None else f"from {lo:g} to {hi:g}"
+        fmt = (lambda v: str(int(v))) if integer else (lambda v: f"{v:g}")
+        bound = f"over {fmt(lo)}" if strict else f"at least {fmt(lo)}"
+        span = bound if hi is None else f"from {fmt(lo)} to {fmt(hi)}"
         raise ValueError(f"{name}: expected {kind} {span}, got {value!r}")
 
 
@@ -151,31 +153,78 @@ def _resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+class SetupError(ValueError):
+    """A run that cannot start, found before any step: ``"option: reason"`` (the command names the flag)."""
+
+
+# what may change between a run and its resumption: the budgets and where it runs, not what it learns from
+_RESUMABLE = ("steps", "minutes", "workers", "threads", "device", "out", "checkpoint_minutes")
+
+
+def _resumed_config_differs(old: dict, cfg: TrainConfig) -> list[str]:
+    new = asdict(cfg)
+    return [f"{k}={old[k]!r} there, {new[k]!r} now" for k in new
+            if k not in _RESUMABLE and k in old and _plain(old[k]) != _plain(new[k])]
+
+
+def _plain(value):
+    return list(value) if isinstance(value, tuple) else value
+
+
 def train(cfg: TrainConfig) -> str:
-    """Run (or resume) all three stages; returns the path of the final weights file."""
-    os.makedirs(cfg.out, exist_ok=True)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    """Run (or resume) all three stages; returns the path of the final weights file.
+
+    Raises :class:`SetupError` before any step where the run cannot start (``out`` a file, CUDA asked for
+    and absent, an ``init`` file that is no weights file of this architecture, a ``kitti_root`` without
+    KITTI's layout, a checkpoint in ``out`` from a run with other options). A ``KeyboardInterrupt``
+    (Ctrl-C) during a stage writes the checkpoint first, so the same command resumes from that step."""
+    from ..weights import WeightsError, load_pretrained
+
+    if not cfg.out:
+        raise SetupError("out: expected a run folder, got ''")
+    if os.path.exists(cfg.out) and not os.path.isdir(cfg.out):
+        raise SetupError(f"out: {cfg.out!r} is a file, expected a run folder")
     device = _resolve_device(cfg.device)
-    torch.manual_seed(cfg.seed)
-    model = DeepPT(cfg.channels, cfg.out_channels).to(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SetupError("device: 'cuda', but torch.cuda.is_available() is False here (a CPU-only torch or no GPU)")
+    torch.manual_seed(cfg.seed)  # (before the model: its initial weights come from the seed)
+    model = DeepPT(cfg.channels, cfg.out_channels)
     ckpt_path = os.path.join(cfg.out, "checkpoint.pt")
-    log = _Log(os.path.join(cfg.out, "train.log"))
     state = {"stage": 1, "step": 0, "seconds": [0.0, 0.0, 0.0]}
     opt_state = None
     if os.path.exists(ckpt_path):
-        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
-        model.load_state_dict(ck["model"], strict=True)
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        differs = _resumed_config_differs(ck.get("config") or {}, cfg)
+        if differs:
+            raise SetupError(f"out: {cfg.out!r} holds the checkpoint of a run with other options ("
+                             + "; ".join(differs) + "): resume with that run's options, or give another --out")
+        try:
+            model.load_state_dict(ck["model"], strict=True)
+        except RuntimeError:  # a checkpoint without its config (older versions), of another architecture
+            raise SetupError(f"out: {cfg.out!r} holds the checkpoint of another architecture than --channels "
+                             f"{cfg.channels} --out-channels {cfg.out_channels}: give another --out") from None
         state, opt_state = ck["state"], ck["optimizer"]
     elif cfg.init:
-        from ..weights import load_pretrained
-
-        init = load_pretrained(path=cfg.init)
+        try:
+            init = load_pretrained(path=cfg.init)
+        except WeightsError as exc:
+            raise SetupError(f"init: {exc}") from None
         if init.config != model.config:
-            raise ValueError(f"--init {cfg.init}: its config {init.config} differs from "
+            raise SetupError(f"init: {cfg.init}: its config {init.config} differs from "
                              f"--channels/--out-channels {model.config}")
         model.load_state_dict(init.state_dict(), strict=True)
-    kitti = kitti_pairs(cfg.kitti_root) if cfg.kitti_root else None
+    try:
+        kitti = kitti_pairs(cfg.kitti_root) if cfg.kitti_root else None
+    except (FileNotFoundError, ValueError) as exc:
+        raise SetupError(f"kitti_root: {exc}") from None
+    try:
+        os.makedirs(cfg.out, exist_ok=True)
+    except OSError as exc:
+        raise SetupError(f"out: cannot make {cfg.out!r} ({exc.strerror or exc})") from None
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    model = model.to(device)
+    log = _Log(os.path.join(cfg.out, "train.log"))
     if cfg.amp and not _native_bf16(device):
         # emulated bf16 is much slower than float32 (a deeppt_fast stage-1 step took 7.7 s against 1.2 s
         # on a 2-core AVX2 CPU): said once, in the log too, and run as asked
@@ -207,35 +256,41 @@ def train(cfg: TrainConfig) -> str:
         bar = tqdm(total=total, initial=state["step"], desc=f"stage {stage}", dynamic_ncols=True)
         model.train(stage == 1)
         stats: dict[str, float] = {}
-        for batch in loader:
-            step = state["step"]
-            elapsed = time.time() - start_time
-            if step >= total or elapsed >= budget:
-                break
-            frac = max(step / total, elapsed / budget)
-            for g in opt.param_groups:
-                g["lr"] = cfg.lr[stage - 1] * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
-            loss, stats = _stage_step(stage, model, batch, device, cfg)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            state["step"] = step + 1
-            state["seconds"][stage - 1] = time.time() - start_time
-            bar.update(1)
-            bar.set_postfix({k: f"{v:.3f}" for k, v in stats.items()})
-            if step % 20 == 0:
-                log(stage=stage, step=step, seconds=round(state["seconds"][stage - 1], 1),
-                    lr=opt.param_groups[0]["lr"], **{k: round(v, 4) for k, v in stats.items()})
-            if time.time() - last_ckpt > cfg.checkpoint_minutes * 60:
-                _save_checkpoint(ckpt_path, model, opt, state)
-                last_ckpt = time.time()
+        try:
+            for batch in loader:
+                step = state["step"]
+                elapsed = time.time() - start_time
+                if step >= total or elapsed >= budget:
+                    break
+                frac = max(step / total, elapsed / budget)
+                for g in opt.param_groups:
+                    g["lr"] = cfg.lr[stage - 1] * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
+                loss, stats = _stage_step(stage, model, batch, device, cfg)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                state["step"] = step + 1
+                state["seconds"][stage - 1] = time.time() - start_time
+                bar.update(1)
+                bar.set_postfix({k: f"{v:.3f}" for k, v in stats.items()})
+                if step % 20 == 0:
+                    log(stage=stage, step=step, seconds=round(state["seconds"][stage - 1], 1),
+                        lr=opt.param_groups[0]["lr"], **{k: round(v, 4) for k, v in stats.items()})
+                if time.time() - last_ckpt > cfg.checkpoint_minutes * 60:
+                    _save_checkpoint(ckpt_path, model, opt, state, cfg)
+                    last_ckpt = time.time()
+        except KeyboardInterrupt:  # Ctrl-C: keep the steps done (a step cut short is done again on resume)
+            _save_checkpoint(ckpt_path, model, opt if state["step"] > 0 else None, state, cfg)
+            log(stage=stage, interrupted=True, step=state["step"], seconds=round(state["seconds"][stage - 1], 1))
+            bar.close()
+            raise
         bar.close()
         log(stage=stage, done=True, steps=state["step"], seconds=round(state["seconds"][stage - 1], 1),
             **{k: round(v, 4) for k, v in stats.items()})
         state["stage"], state["step"] = stage + 1, 0
         # no optimizer state: the next stage trains other parameters with a fresh optimizer (a resume there
         # loading this stage's moments into it failed on their shapes)
-        _save_checkpoint(ckpt_path, model, None, state)
+        _save_checkpoint(ckpt_path, model, None, state, cfg)
 
     weights = os.path.join(cfg.out, "deeppt.pt")
     model.eval()
@@ -248,11 +303,11 @@ def train(cfg: TrainConfig) -> str:
     return weights
 
 
-def _save_checkpoint(path: str, model, opt, state) -> None:
-    """Model, optimizer (``None`` between stages) and progress, written atomically."""
+def _save_checkpoint(path: str, model, opt, state, cfg: TrainConfig) -> None:
+    """Model, optimizer (``None`` between stages), progress and the run's options, written atomically."""
     tmp = path + ".tmp"
-    torch.save({"model": model.state_dict(), "optimizer": None if opt is None else opt.state_dict(), "state": state},
-               tmp)
+    torch.save({"model": model.state_dict(), "optimizer": None if opt is None else opt.state_dict(), "state": state,
+                "config": asdict(cfg)}, tmp)
     os.replace(tmp, path)
 
 

@@ -50,8 +50,9 @@ def test_resume_at_a_stage_boundary(tmp_path, monkeypatch, old_style):
         return step(stage, *a, **k)
 
     monkeypatch.setattr(loop, "_stage_step", stop_at_stage_3)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(SystemExit) as exc:
         main(args)
+    assert exc.value.code == 130
     ck = torch.load(out / "checkpoint.pt", weights_only=True)
     assert ck["state"]["stage"] == 3 and ck["state"]["step"] == 0 and ck["optimizer"] is None
     if old_style:  # as earlier versions wrote it: the finished stage's optimizer (the score head's moments)
@@ -126,12 +127,69 @@ def test_init_fine_tunes_from_a_weights_file(tmp_path):
     assert summary["config"]["leaves"] == 2
 
 
-def test_init_with_another_architecture_names_the_argument(tmp_path):
+def test_init_with_another_architecture_names_the_argument(tmp_path, capsys):
     main(["--out", str(tmp_path / "a"), "--steps", "1,1,1", "--batch-pairs", "2", "--points", "8", "--size", "96",
           "--workers", "0", "--channels", "8", "--out-channels", "16"])
-    with pytest.raises(ValueError, match="--init .*differs"):
+    with pytest.raises(SystemExit):
         main(["--out", str(tmp_path / "b"), "--steps", "1,1,1", "--init", str(tmp_path / "a" / "deeppt.pt"),
               "--channels", "16", "--out-channels", "16", "--workers", "0"])
+    assert "argument --init: " in capsys.readouterr().err and not (tmp_path / "b").exists()
+
+
+TINY = ["--batch-pairs", "2", "--points", "8", "--size", "96", "--workers", "0", "--channels", "8",
+        "--out-channels", "16"]
+
+
+def test_a_run_that_cannot_start_names_the_flag_and_makes_no_folder(tmp_path, capsys, monkeypatch):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not weights")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for args, says in ((["--out", str(afile)], "argument --out: "), (["--out", ""], "argument --out: "),
+                       (["--device", "cuda"], "argument --device: 'cuda', but torch.cuda.is_available() is False"),
+                       (["--init", str(tmp_path / "missing.pt")], "argument --init: "),
+                       (["--init", str(junk)], "argument --init: "),
+                       (["--kitti-root", str(tmp_path / "nokitti")], "argument --kitti-root: "),
+                       (["--seed", str(2 ** 70)], "argument --seed: expected an integer from 0 to 4294967295")):
+        out = [] if "--out" in args else ["--out", str(tmp_path / "r")]
+        with pytest.raises(SystemExit) as exc:
+            main(out + args + ["--steps", "1,1,1"] + TINY)
+        assert exc.value.code == 2, args
+        err = capsys.readouterr().err
+        assert says in err and "Traceback" not in err, (args, err)
+    assert not (tmp_path / "r").exists() and afile.read_text() == "x"
+
+
+def test_ctrl_c_keeps_the_steps_done_and_a_resume_asks_for_the_same_options(tmp_path, capsys, monkeypatch):
+    import cvdeeppt.train.loop as loop
+
+    out = tmp_path / "run"
+    args = ["--out", str(out), "--steps", "6,1,1"] + TINY
+    step, calls = loop._stage_step, []
+
+    def ctrl_c_at_step_4(stage, *a, **k):
+        calls.append(stage)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return step(stage, *a, **k)
+
+    monkeypatch.setattr(loop, "_stage_step", ctrl_c_at_step_4)
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    assert exc.value.code == 130 and "the same command resumes" in capsys.readouterr().err
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ck["state"]["stage"] == 1 and ck["state"]["step"] == 3 and ck["optimizer"] is not None
+    monkeypatch.setattr(loop, "_stage_step", step)
+    for other, says in ((["--seed", "7"], "seed=0 there, 7 now"), (["--lr", "0,0,0"], "lr=")):
+        with pytest.raises(SystemExit):
+            main(args + other)
+        err = capsys.readouterr().err
+        assert "argument --out: " in err and "holds the checkpoint of a run with other options" in err and says in err
+    main(args + ["--minutes", "30,30,30"])  # a budget may change on resume
+    log = [json.loads(line) for line in open(out / "train.log")]
+    assert [(r["stage"], r["steps"]) for r in log if r.get("done")] == [(1, 6), (2, 1), (3, 1)]
+    assert any(r.get("interrupted") for r in log)
 
 
 @pytest.mark.parametrize("native", [False, True])
