@@ -182,7 +182,7 @@ def test_fit_learns_which_answer_is_nearer():
         fit(X[:0], e_track[:0], e_dis[:0])
 
 
-def test_fit_command_writes_a_selector_the_tracker_reads(tmp_path, capsys):
+def test_fit_command_writes_a_selector_the_tracker_reads(tmp_path, capsys, monkeypatch):
     with pytest.raises(ValueError, match="dis_check=0"):
         collect(DeepTracker("deeppt_fast"), 1, 5, 50, progress=False)
     out = tmp_path / "sel.json"
@@ -197,6 +197,16 @@ def test_fit_command_writes_a_selector_the_tracker_reads(tmp_path, capsys):
         with pytest.raises(SystemExit):
             main(["--out", str(out), *args])
         assert match in capsys.readouterr().err
+    # refused before any tracking: a cap of 0 (NaN coefficients with --floor 0), a negative seed, an --out
+    # that is a folder or under a file
+    monkeypatch.setattr("cvdeeppt.train.selector.collect", lambda *a, **k: pytest.fail("tracked before refusing"))
+    for args, match in ((["--cap", "0", "--floor", "0"], "argument --cap: expected a number > 0"),
+                        (["--seed", "-1"], "argument --seed: expected an int >= 0"),
+                        (["--out", str(tmp_path)], "argument --out: expected a file name"),
+                        (["--out", str(out / "x.json")], "argument --out: cannot make the folder")):
+        with pytest.raises(SystemExit):
+            main((["--out", str(tmp_path / "s2.json")] if "--out" not in args else []) + args)
+        assert match in capsys.readouterr().err, args
 
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import platform
 import sys
 import time
@@ -108,6 +109,19 @@ def main(argv=None) -> None:
     for name in ("cap", "floor", "l2"):
         if not np.isfinite(getattr(args, name)) or getattr(args, name) < 0:
             p.error(f"argument --{name}: expected a finite number >= 0, got {getattr(args, name)}")
+    if args.cap == 0:  # every error capped to 0: nothing to learn (and with --floor 0 NaN coefficients)
+        p.error("argument --cap: expected a number > 0, got 0.0")
+    if args.seed < 0:
+        p.error(f"argument --seed: expected an int >= 0, got {args.seed}")
+    out = Path(args.out)  # checked now, not after the tracking
+    if out.is_dir() or not args.out:
+        p.error(f"argument --out: expected a file name for the JSON file, got {args.out!r}")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        p.error(f"argument --out: cannot make the folder {str(out.parent)!r} ({exc.strerror or exc})")
+    if not os.access(out.parent, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        p.error(f"argument --out: cannot write {args.out!r}")
     t0 = time.perf_counter()
     if args.weights is not None:
         try:
@@ -140,8 +154,6 @@ def main(argv=None) -> None:
                              "chosen": float(np.mean(err < 3))},
     }
     sel = DisSelector(sel.mean, sel.scale, sel.coef, sel.intercept, provenance)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     text = sel.to_json()
     out.write_text(text, encoding="utf-8")
     print(f"{len(X)} points: within 1 px tracker {provenance['train_within_1px']['tracker']:.3f}, "
