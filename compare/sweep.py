@@ -118,17 +118,31 @@ def _done(folder: Path, argv: Sequence[str]) -> bool:
         return False
 
 
+def _check_values(options: Dict[str, object]) -> None:
+    """Raise ``ValueError`` (cvdeeppt's ``InputError``) for option values the tracker refuses; nothing
+    where cvdeeppt cannot be imported (the base run then says so)."""
+    try:
+        from cvdeeppt.tracker import _check_options
+    except ImportError:
+        return
+    _check_options(dict(options))
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Run the sweep; returns the exit status (see the module docstring)."""
     args, rest = build_parser().parse_known_args(argv)
     cargs = compare_parser().parse_args(rest)  # a bad benchmark argument exits 2 here, as python -m compare
     variants = [v.split() for v in args.vary]
+    where = ["--vary"] * len(variants)  # how the messages name each variant's source
     if args.vary_file is not None:
         try:
-            variants += read_variants(Path(args.vary_file).read_text())
+            from_file = read_variants(Path(args.vary_file).read_text())
         except (OSError, UnicodeDecodeError) as e:
             print(f"--vary-file {args.vary_file}: cannot be read ({e})", file=sys.stderr)
             return 2
+        variants += from_file
+        where += [f"--vary-file {args.vary_file}:"] * len(from_file)
+    where = [w for w, v in zip(where, variants) if v]
     variants = [v for v in variants if v]
     if not variants:
         print("python -m compare.sweep: no variant (--vary KEY=VALUE or --vary-file FILE)", file=sys.stderr)
@@ -138,15 +152,21 @@ def main(argv: Optional[List[str]] = None) -> int:
               file=sys.stderr)
         return 2
     runs: List[Tuple[str, List[str]]] = [(BASE, [])]
-    for words in variants:
+    try:
+        base_options = parse_deep_options(cargs.option)
+    except ValueError as e:  # (its message names --option)
+        print(e, file=sys.stderr)
+        return 2
+    for words, source in zip(variants, where):
         try:
-            parse_deep_options(words)
+            # the values too, as the tracker will check them: a bad one is found before the base run, not after
+            _check_values({**base_options, **parse_deep_options(words)})
         except ValueError as e:
-            print(f"--vary {' '.join(words)}: {e}", file=sys.stderr)
+            print(f"{source} {' '.join(words)}: {e}", file=sys.stderr)
             return 2
         name = variant_folder(words)
         if name in (n for n, _ in runs):
-            print(f"--vary {' '.join(words)}: given twice (or it names the base run's folder)", file=sys.stderr)
+            print(f"{source} {' '.join(words)}: given twice (or it names the base run's folder)", file=sys.stderr)
             return 2
         runs.append((name, words))
     out = Path(args.out)

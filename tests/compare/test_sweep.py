@@ -83,12 +83,26 @@ def test_a_sweep_runs_each_variant_once_and_resumes(tmp_path, chairs_root, capsy
     ([], "no variant"), (["--vary", "nosuch=1"], "--vary nosuch=1: --option nosuch=1: unknown option"),
     (["--vary", "refine=false", "--vary", "refine=false"], "given twice"),
     (["--vary", "refine=false", "--methods", "klt,dis"], "no Deep-PT method"),
-    (["--vary-file", "/nonexistent/variants.txt"], "--vary-file /nonexistent/variants.txt: cannot be read")])
-def test_bad_sweeps_exit_2_and_say_why(tmp_path, chairs_root, capsys, extra, says):
+    (["--vary-file", "/nonexistent/variants.txt"], "--vary-file /nonexistent/variants.txt: cannot be read"),
+    # a value the tracker refuses is found before the base run (it used to end the sweep after it)
+    (["--vary", "refine=false", "--vary", "dis_fine=5"], "--vary dis_fine=5: DeepTracker: option dis_fine"),
+    (["--vary", "score_threshold=-1"], "--vary score_threshold=-1: "),
+    (["--option", "neighbours=2.5", "--vary", "refine=false"], "--option neighbours=2.5: expected an integer")])
+def test_bad_sweeps_exit_2_and_say_why(tmp_path, chairs_root, capsys, monkeypatch, extra, says):
+    monkeypatch.setattr("compare.sweep.compare_main", lambda argv: pytest.fail("ran a benchmark"))
     out = tmp_path / "sweep"
     assert main(["--chairs", str(chairs_root), "--out", str(out), "--no-progress", *extra]) == 2
     assert says in capsys.readouterr().err
     assert not out.exists()
+
+
+@needs_deep
+def test_a_bad_line_of_the_vary_file_is_named_as_the_files(tmp_path, chairs_root, capsys):
+    lines = tmp_path / "variants.txt"
+    lines.write_text("refine=false\nnosuch=1  # a typo\n")
+    assert main(["--chairs", str(chairs_root), "--vary-file", str(lines), "--out", str(tmp_path / "s"),
+                 "--no-progress"]) == 2
+    assert f"--vary-file {lines}: nosuch=1: --option nosuch=1: unknown option" in capsys.readouterr().err
 
 
 def test_a_bad_benchmark_argument_exits_2(tmp_path, capsys):
