@@ -44,7 +44,24 @@ def load_run(folder) -> Dict[str, object]:
                        f"got {type(e).__name__}: {e}") from None
     if not isinstance(results, dict) or not isinstance(info, dict):
         raise RunError(f"{folder}: expected JSON objects in results.json and run.json")
-    return {"folder": str(folder), "results": results, "options": dict(info.get("deep_options") or {})}
+    # results.json: {dataset: {subset: {method: figures}}}; run.json's deep_options: {key: value}
+    if not all(isinstance(sub, dict) and all(isinstance(m, dict) for m in sub.values()) for sub in results.values()):
+        raise RunError(f"{folder}: expected results.json to map each dataset to subsets of methods' figures")
+    options = info.get("deep_options") or {}
+    if not isinstance(options, dict):
+        raise RunError(f"{folder}: expected run.json's deep_options to be an object, got {type(options).__name__}")
+    setting = {k: info.get(k) for k in SETTING}
+    return {"folder": str(folder), "results": results, "options": dict(options), "setting": setting}
+
+
+#: run.json's entries that make two runs the same benchmark but for their options (diff warns where they differ)
+SETTING = ("points", "seed", "max_motion", "kitti_gt", "lk_params", "datasets", "deep_weights")
+
+
+def setting_differences(base: Dict[str, object], run: Dict[str, object]) -> List[str]:
+    """The :data:`SETTING` entries in which ``run`` differs from ``base`` (runs of older versions may lack some)."""
+    a, b = base.get("setting", {}), run.get("setting", {})
+    return [k for k in SETTING if a.get(k) is not None and b.get(k) is not None and a[k] != b[k]]
 
 
 def run_label(run: Dict[str, object], base: Dict[str, object]) -> str:
@@ -142,22 +159,36 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    for flag, target in (("--out", args.out), ("--json", args.json)):  # checked before the tables are printed
+        if target and (Path(target).is_dir() or not Path(target).parent.is_dir()):
+            print(f"python -m compare.diff: {flag} {target}: expected a file in an existing folder", file=sys.stderr)
+            return 2
     try:
         base = load_run(args.base)
         runs = [load_run(r) for r in args.runs]
     except RunError as e:
         print(f"python -m compare.diff: {e}", file=sys.stderr)
         return 2
+    for run in runs:
+        other = setting_differences(base, run)
+        if other:
+            print(f"python -m compare.diff: warning: {run['folder']} is not the same benchmark as {args.base} "
+                  f"(run.json: its {', '.join(other)} {'differs' if len(other) == 1 else 'differ'}), so the "
+                  "differences are not the options' alone", file=sys.stderr)
     diff = differences(base, runs)
     if not diff["methods"] or not any(r["changes"] for r in diff["runs"]):
         print(f"python -m compare.diff: the runs share no method and dataset with {args.base}", file=sys.stderr)
         return 2
     text = markdown(diff)
     print(text, end="")
-    if args.out:
-        Path(args.out).write_text(text)
-    if args.json:
-        Path(args.json).write_text(json.dumps(diff, indent=2) + "\n")
+    try:
+        if args.out:
+            Path(args.out).write_text(text)
+        if args.json:
+            Path(args.json).write_text(json.dumps(diff, indent=2) + "\n")
+    except OSError as e:
+        print(f"python -m compare.diff: cannot write {e.filename} ({e.strerror or e})", file=sys.stderr)
+        return 2
     return 0
 
 

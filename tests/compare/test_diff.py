@@ -77,6 +77,19 @@ def test_bad_folders_exit_2_and_name_them(tmp_path, capsys):
     (bad / "run.json").write_text("{}")
     assert main([str(good), str(bad)]) == 2
     assert "bad: expected JSON objects" in capsys.readouterr().err
+    # objects of the wrong shape (they ended in AttributeError / TypeError)
+    flat = _write_run(tmp_path / "flat", {"a": 1}, {})
+    assert main([str(good), str(flat)]) == 2
+    assert "flat: expected results.json to map each dataset" in capsys.readouterr().err
+    listed = _write_run(tmp_path / "listed", {"kitti": {"all": {"deep": _flow(0.8, 0.85, 0.9, 0.7)}}}, [1, 2])
+    assert main([str(good), str(listed)]) == 2
+    assert "listed: expected run.json's deep_options to be an object, got list" in capsys.readouterr().err
+    # outputs that cannot be written: said before the tables are printed
+    same = _write_run(tmp_path / "same", {"kitti": {"all": {"deep": _flow(0.8, 0.85, 0.9, 0.7)}}}, {"refine": False})
+    for flag, target in (("--out", tmp_path), ("--json", tmp_path / "no" / "d.json")):
+        assert main([str(good), str(same), flag, str(target)]) == 2
+        captured = capsys.readouterr()
+        assert f"{flag} {target}: expected a file in an existing folder" in captured.err and not captured.out
 
 
 def test_two_benchmark_runs_end_to_end(tmp_path, chairs_root):
@@ -91,6 +104,7 @@ def test_two_benchmark_runs_end_to_end(tmp_path, chairs_root):
     r = subprocess.run([sys.executable, "-m", "compare.diff", *map(str, outs), "--out", str(md), "--json", str(js)],
                        cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
+    assert "is not the same benchmark" in r.stderr and "its seed differs" in r.stderr  # (the points differ)
     assert r.stdout == md.read_text() and "### klt" in r.stdout and "### dis" in r.stdout
     diff = json.loads(js.read_text())
     assert diff["methods"] == ["klt", "dis"] and diff["runs"][0]["label"] == "seed1"
