@@ -87,9 +87,14 @@ def load_pretrained(name: str = "deeppt", path=None, sha256: str | None = None) 
     try:
         try:
             blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError:  # (torch's own text would suggest loading it unsafely)
+        except (pickle.UnpicklingError, KeyError, EOFError):  # (torch's own text would suggest loading it
+            # unsafely; a file that is no pickle at all reads as a KeyError of its first byte)
             raise ValueError("torch.load(weights_only=True) refuses it: it holds objects other than tensors and "
                              "plain containers, or it is no torch file at all") from None
+        if not (isinstance(blob, dict) and "config" in blob and "state_dict" in blob):
+            raise ValueError("expected a dict with 'config' and 'state_dict' (what python -m cvdeeppt.train "
+                             f"writes), got {type(blob).__name__}" + (f" with keys {sorted(map(str, blob))[:5]}"
+                                                                       if isinstance(blob, dict) else ""))
         config, state = blob["config"], blob["state_dict"]
         with torch.device("meta"):  # the architecture the config asks for, without allocating it
             expected = {k: tuple(v.shape) for k, v in DeepPT(**config).state_dict().items()}

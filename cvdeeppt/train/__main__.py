@@ -37,18 +37,27 @@ def main(argv=None) -> None:
     d = TrainConfig()
     p = argparse.ArgumentParser(prog="python -m cvdeeppt.train", description=__doc__)
     p.add_argument("--out", default=d.out, help="run folder: checkpoint.pt, train.log, deeppt.pt")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--channels", type=int, default=d.channels)
-    p.add_argument("--out-channels", type=int, default=d.out_channels)
-    p.add_argument("--batch-pairs", type=int, default=d.batch_pairs)
-    p.add_argument("--points", type=int, default=d.points)
-    p.add_argument("--size", type=int, default=d.size)
+    p.add_argument("--seed", type=int, default=d.seed, help=f"seeds the weights and the data, 0 to 2**32 - 1 "
+                                                               f"(default {d.seed})")
+    p.add_argument("--channels", type=int, default=d.channels,
+                   help=f"width of the tower's hidden layers (default {d.channels}; deeppt_fast: 16)")
+    p.add_argument("--out-channels", type=int, default=d.out_channels,
+                   help=f"feature vector length (default {d.out_channels}; deeppt_fast: 32)")
+    p.add_argument("--batch-pairs", type=int, default=d.batch_pairs,
+                   help=f"synthetic pairs per step, at least 2 (default {d.batch_pairs})")
+    p.add_argument("--points", type=int, default=d.points, help=f"query points per pair (default {d.points})")
+    p.add_argument("--size", type=int, default=d.size, help=f"side of the crops, px (default {d.size})")
     p.add_argument("--steps", type=_triple(int), default=d.steps, help="steps of stages 1,2,3")
     p.add_argument("--minutes", type=_triple(float), default=d.minutes, help="time bound of stages 1,2,3")
-    p.add_argument("--lr", type=_triple(float), default=d.lr)
-    p.add_argument("--sigma", type=float, default=d.sigma)
-    p.add_argument("--workers", type=int, default=d.workers)
-    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--lr", type=_triple(float), default=d.lr,
+                   help="peak learning rates of stages 1,2,3 (Adam, cosine decay; default "
+                        + ",".join(f"{v:g}" for v in d.lr) + ")")
+    p.add_argument("--sigma", type=float, default=d.sigma,
+                   help=f"std of stage 1's Gaussian target around the true position, px (default {d.sigma:g})")
+    p.add_argument("--workers", type=int, default=d.workers,
+                   help=f"data worker processes, 0: in the training process (default {d.workers})")
+    p.add_argument("--threads", type=int, default=d.threads,
+                   help="torch threads of the training process (default 0: torch's own choice)")
     p.add_argument("--device", default=d.device, choices=["cpu", "cuda", "auto"])
     p.add_argument("--kitti-root", default=None, help="KITTI 2012/2015 folder with training/ to mix in")
     p.add_argument("--kitti-share", type=_share, default=d.kitti_share)

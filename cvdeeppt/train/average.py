@@ -55,6 +55,8 @@ def main(argv=None) -> None:
     p.add_argument("weights", nargs="+", help="weights files written by python -m cvdeeppt.train (two or more)")
     p.add_argument("--out", required=True, help="file to write the average to")
     args = p.parse_args(argv)
+    if len(args.weights) < 2:  # (the function's own message names its parameter, paths)
+        p.error(f"argument weights: expected at least two weights files, got {len(args.weights)}")
     try:
         digest = average_weights(args.weights, args.out)
     except (ValueError, WeightsError) as exc:

@@ -34,7 +34,7 @@ def test_average_is_the_mean_of_every_float_tensor(tmp_path, capsys):
             assert torch.equal(c[k], b[k])
 
 
-def test_average_refuses_other_architectures_and_a_single_file(tmp_path):
+def test_average_refuses_other_architectures_and_a_single_file(tmp_path, capsys):
     _write(tmp_path / "a.pt", 0, channels=4, out_channels=8)
     _write(tmp_path / "b.pt", 1, channels=8, out_channels=8)
     with pytest.raises(WeightsError, match="same architecture"):
@@ -46,4 +46,7 @@ def test_average_refuses_other_architectures_and_a_single_file(tmp_path):
         average_weights([tmp_path / "a.pt", tmp_path / "bad.pt"], str(tmp_path / "c.pt"))
     with pytest.raises(SystemExit):  # the command reports it as a usage error
         main([str(tmp_path / "a.pt"), str(tmp_path / "b.pt"), "--out", str(tmp_path / "c.pt")])
+    with pytest.raises(SystemExit):  # ... naming its own argument, not the function's parameter
+        main([str(tmp_path / "a.pt"), "--out", str(tmp_path / "c.pt")])
+    assert "argument weights: expected at least two weights files, got 1" in capsys.readouterr().err
     assert not (tmp_path / "c.pt").exists()
