@@ -7,6 +7,7 @@ A sequence folder holds ``1.ppm ... 6.ppm`` and ``H_1_2 ... H_1_6`` (3x3 text, m
 from __future__ import annotations
 
 import functools
+import logging
 from pathlib import Path
 from typing import Optional
 
@@ -14,6 +15,8 @@ import numpy as np
 
 from .base import Dataset, HomographyPair, HomographySample
 from .io import DatasetError, read_image
+
+_log = logging.getLogger("compare")
 
 __all__ = ["read_hpatches", "read_homography_file"]
 
@@ -82,6 +85,9 @@ def read_hpatches(root: Path | str, name: Optional[str] = None) -> Dataset:
             hfile, imgk = seq / f"H_1_{k}", seq / f"{k}.ppm"
             if hfile.is_file() and imgk.is_file():
                 pairs.append(HomographyPair(f"{seq.name} 1-{k}", functools.partial(_load, seq / "1.ppm", imgk, hfile)))
+            elif hfile.is_file() or imgk.is_file():  # half a pair: said, as an unreadable H_1_k is
+                _log.warning("%s: %s without %s; pair 1-%d skipped", seq, (hfile if hfile.is_file() else imgk).name,
+                             imgk.name if hfile.is_file() else hfile.name, k)
     if not pairs:
         raise DatasetError(f"{root}: no HPatches sequences (folders with 1.ppm ... 6.ppm and H_1_k)")
     return Dataset(name or "hpatches", "homography", "hpatches", root, pairs)

@@ -170,6 +170,18 @@ def test_read_hpatches_single_and_parent(tmp_path):
         read_hpatches(tmp_path / "hp").items[0].load()
 
 
+def test_half_an_hpatches_pair_is_skipped_with_a_warning(tmp_path, caplog):
+    H = np.array([[1.0, 0, 2.0], [0, 1.0, -1.0], [0, 0, 1.0]])
+    seq = tmp_path / "v_test"
+    _hpatches_seq(seq, H)
+    cv2.imwrite(str(seq / "3.ppm"), cv2.imread(str(seq / "2.ppm")))  # an image without its H_1_3
+    (seq / "H_1_4").write_text((seq / "H_1_2").read_text())  # a homography without its 4.ppm
+    with caplog.at_level("WARNING", logger="compare"):
+        ds = read_hpatches(seq)
+    assert [p.name for p in ds.items] == ["v_test 1-2"]
+    assert "3.ppm without H_1_3; pair 1-3 skipped" in caplog.text and "H_1_4 without 4.ppm" in caplog.text
+
+
 # ----------------------------------------------------------------------------------------------- MIS
 
 def _mis_frames(seq, n=3):
