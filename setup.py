@@ -1,6 +1,7 @@
 """cvdeeppt: the Deep-PT sparse point tracker as an OpenCV drop-in (setuptools)."""
 import os
 import site
+import sys
 import sysconfig
 from importlib import metadata
 
@@ -11,16 +12,18 @@ OPENCV_DISTRIBUTIONS = ("opencv-python", "opencv-contrib-python", "opencv-python
 
 
 def _target_site_dirs() -> list[str]:
-    """The site-packages of the interpreter that runs this file, and its user site where there is one.
+    """The site-packages of the interpreter that runs this file, and its user site where there is one (not
+    in a virtual environment, which does not see it).
 
     pip builds in an isolated environment by default: this interpreter, with its own site-packages taken off
     ``sys.path``, so ``importlib.metadata`` alone would never see what is installed where the wheel goes.
     """
     dirs = [sysconfig.get_paths()[k] for k in ("purelib", "platlib")]
-    try:
-        dirs.append(site.getusersitepackages())
-    except AttributeError:  # (a virtualenv's own site module may lack it)
-        pass
+    if sys.prefix == sys.base_prefix:  # the user site counts outside a virtual environment only
+        try:
+            dirs.append(site.getusersitepackages())
+        except AttributeError:  # (a virtualenv's own site module may lack it)
+            pass
     return [d for d in dict.fromkeys(dirs) if d and os.path.isdir(d)]
 
 

@@ -51,11 +51,14 @@ def load_run(folder) -> Dict[str, object]:
     if not isinstance(options, dict):
         raise RunError(f"{folder}: expected run.json's deep_options to be an object, got {type(options).__name__}")
     setting = {k: info.get(k) for k in SETTING}
+    if isinstance(setting["datasets"], list):  # by name and size: a root typed otherwise is the same data
+        setting["datasets"] = [{k: d.get(k) for k in ("name", "items")} if isinstance(d, dict) else d
+                               for d in setting["datasets"]]
     return {"folder": str(folder), "results": results, "options": dict(options), "setting": setting}
 
 
 #: run.json's entries that make two runs the same benchmark but for their options (diff warns where they differ)
-SETTING = ("points", "seed", "max_motion", "kitti_gt", "lk_params", "datasets", "deep_weights")
+SETTING = ("points", "seed", "max_motion", "kitti_gt", "lk_params", "datasets", "deep_weights", "deep_fast_weights")
 
 
 def setting_differences(base: Dict[str, object], run: Dict[str, object]) -> List[str]:

@@ -336,9 +336,9 @@ def write_outputs(results: Sequence[DatasetResult], run_info: Dict, out: Path | 
         md.append("")
     md.append(markdown_tables(results))
     pngs = [p.name for k, p in files.items() if p.suffix == ".png"]
-    if pngs:
+    if pngs or not plots:
         md += ["## Plots", ""] + [f"![{n}]({n})" for n in pngs] + [""]
-    if not plots:
-        md += ["## Plots", "", "No" + NO_PLOTS[2:] + ".", ""]
+        if not plots:  # (the qualitative images are OpenCV's own drawing, there all the same)
+            md += ["No accuracy or time" + NO_PLOTS[2:] + ".", ""]
     files["report"].write_text("\n".join(md))
     return files

@@ -367,17 +367,6 @@ def _main_with_lk(args, options) -> int:
     if args.repeats < 1:
         print("--repeats must be at least 1", file=sys.stderr)
         return 2
-    out = Path(args.out)  # made now: a folder that cannot be written ends the run before it starts
-    try:
-        if out.exists() and not out.is_dir():
-            raise OSError(f"{args.out} is a file")
-        out.mkdir(parents=True, exist_ok=True)
-        if not os.access(out, os.W_OK | os.X_OK):
-            raise OSError("cannot write into it")
-    except OSError as e:
-        print(f"--out {args.out}: expected a folder it can write into ({getattr(e, 'strerror', None) or e})",
-              file=sys.stderr)
-        return 2
     if options:
         try:
             set_deep_options(options)
@@ -388,6 +377,17 @@ def _main_with_lk(args, options) -> int:
             print(f"--option: {e}", file=sys.stderr)
             return 2
     try:
+        out = Path(args.out)  # the last argument checked (a bad one leaves no folder); made now, before any timing
+        try:
+            if out.exists() and not out.is_dir():
+                raise OSError(f"{args.out} is a file")
+            out.mkdir(parents=True, exist_ok=True)
+            if not os.access(out, os.W_OK | os.X_OK):
+                raise OSError("cannot write into it")
+        except OSError as e:
+            print(f"--out {args.out}: expected a folder it can write into ({getattr(e, 'strerror', None) or e})",
+                  file=sys.stderr)
+            return 2
         return _main(args, options)
     finally:
         if options:

@@ -102,10 +102,12 @@ def _done(folder: Path, argv: Sequence[str]) -> bool:
     the same weights files by their sha256)."""
     try:
         info = json.loads((folder / "run.json").read_text())
-        if not (folder / "results.json").is_file():
+        results = json.loads((folder / "results.json").read_text())
+        # a run that evaluated nothing (compare's exit 1) is not done: run again, it says why again
+        if not any(isinstance(sub, dict) and any(sub.values()) for ds in results.values() for sub in ds.values()):
             return False
         words = shlex.split(info["command"])
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return False
     if words[:3] != ["python", "-m", "compare"]:
         return False
@@ -154,8 +156,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     runs: List[Tuple[str, List[str]]] = [(BASE, [])]
     try:
         base_options = parse_deep_options(cargs.option)
-    except ValueError as e:  # (its message names --option)
-        print(e, file=sys.stderr)
+        _check_values(base_options)  # on its own first: a bad base value is not a variant's fault
+    except ValueError as e:
+        print(e if str(e).startswith("--option") else f"--option: {e}", file=sys.stderr)
         return 2
     for words, source in zip(variants, where):
         try:
@@ -170,6 +173,9 @@ def main(argv: Optional[List[str]] = None) -> int:
             return 2
         runs.append((name, words))
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        print(f"--out {args.out}: expected a folder, and that is a file", file=sys.stderr)
+        return 2
     for name, words in tqdm(runs, unit="run", disable=args.no_progress, leave=False, file=sys.stderr):
         folder = out / name
         run_argv = list(rest) + [a for kv in words for a in ("--option", kv)] + ["--out", str(folder), "--no-progress"]

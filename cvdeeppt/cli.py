@@ -134,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", metavar="CSV", help="tracks to write: frame,track,x,y,score")
     p.add_argument("--max-points", type=int, default=500, metavar="N", help="most live points (default 500)")
     p.add_argument("--min-points", type=int, default=None, metavar="N",
-                   help="detect again below this many live points (default: 2/5 of --max-points, 200 for 500)")
+                   help="detect again below this many live points (default 200, or --max-points where fewer)")
     p.add_argument("--method", choices=("deep", "klt"), default="deep", help="tracker (default deep)")
     p.add_argument("--fb-check", action="store_true", help="drop points that fail the forward-backward check")
     p.add_argument("--min-distance", type=float, default=7.0, metavar="PX", help="between points (default 7)")
@@ -224,6 +224,8 @@ def track(args: argparse.Namespace) -> int:
             return _fail(f"--scale: {args.scale:g} would make the {w}x{h} frames {w * args.scale:.4g}x"
                          f"{h * args.scale:.4g} px, which OpenCV cannot resize them to ({type(exc).__name__}: "
                          f"{str(exc).strip().splitlines()[-1][:200]})", 2)
+        if args.out and not Path(args.out).parent.is_dir():  # (before the CSV is opened, and so emptied)
+            return _fail(f"cannot write --out '{args.out}': no folder '{Path(args.out).parent}'", 2)
         if args.csv:
             try:
                 csv_file = open(args.csv, "w", newline="", encoding="utf-8")
@@ -236,9 +238,6 @@ def track(args: argparse.Namespace) -> int:
             fourcc = cv2.VideoWriter_fourcc(*_FOURCC.get(suffix, "mp4v"))
             fps = args.fps or source.fps or 25.0
             h, w = first.shape[:2]
-            folder = Path(args.out).parent
-            if not folder.is_dir():
-                return _fail(f"cannot write --out '{args.out}': no folder '{folder}'", 2)
             writer = cv2.VideoWriter(args.out, fourcc, fps, (w, h), True)
             if not writer.isOpened():
                 return _fail(f"cannot write --out '{args.out}': OpenCV has no writer for '{suffix or args.out}' "

@@ -81,8 +81,8 @@ class PointTracker:
         At most this many live points; a detection adds up to ``max_points - live``.
     min_points : int or None
         Detect again when fewer than this many are alive (the paper's epsilon). ``0 <= min_points
-        <= max_points``; the first frame is always detected. ``None`` (the default): two fifths of
-        ``max_points``, rounded down (200 for the default 500).
+        <= max_points``; the first frame is always detected. ``None`` (the default): 200, or
+        ``max_points`` where that is fewer.
     min_distance : float
         New points keep at least this distance (px) from each other and from the live points.
     quality_level : float
@@ -133,7 +133,7 @@ class PointTracker:
                  history: int | None = None, method: str = "deep", lk_params: dict | None = None,
                  detector: str | None = None, block_size: int = 7, model="deeppt", device=None) -> None:
         self.max_points = api._int("max_points", max_points, 1, api._INT_MAX)
-        self.min_points = (self.max_points * 2 // 5 if min_points is None
+        self.min_points = (min(200, self.max_points) if min_points is None
                            else api._int("min_points", min_points, 0, self.max_points))
         self.min_distance = _float("min_distance", min_distance, 0.0)
         self.quality_level = _float("quality_level", quality_level, 0.0)

@@ -135,6 +135,11 @@ def test_unwritable_output_and_bad_arguments(folder, tmp_path, capsys):
     assert cli.main(["track", str(folder), "--out", str(tmp_path / "no" / "dir" / "a.mp4")] + SMALL) == 2
     err = capsys.readouterr().err
     assert "a.mp4" in err and f"no folder '{tmp_path / 'no' / 'dir'}'" in err, err
+    kept = tmp_path / "mine.csv"  # an existing --csv is not emptied by a run that cannot write its --out
+    kept.write_text("my data\n")
+    assert cli.main(["track", str(folder), "--csv", str(kept), "--out", str(tmp_path / "no" / "a.mp4")] + SMALL) == 2
+    assert kept.read_text() == "my data\n"
+    capsys.readouterr()
     assert cli.main(["track", str(folder), "--csv", str(tmp_path / "no" / "t.csv")] + SMALL) == 2
     assert "t.csv" in capsys.readouterr().err
     assert cli.main(["track", str(folder), "--max-points", "0", "--no-progress"]) == 2

@@ -349,7 +349,8 @@ def tracker_params(draw):
     """PointTracker keywords: mostly usable (min_points <= max_points), each one now and then not."""
     max_points = draw(_or_bad(st.integers(1, 60), st.sampled_from([0, -1, 2 ** 31, 1.5])))
     good_min = st.integers(0, max_points) if isinstance(max_points, int) and max_points >= 0 else st.just(0)
-    params = {"max_points": max_points, "min_points": draw(_or_bad(good_min, st.sampled_from([-1, 61, 2.0])))}
+    params = {"max_points": max_points,
+              "min_points": draw(_or_bad(st.none() | good_min, st.sampled_from([-1, 61, 2.0])))}
     for key, strategy in {
         "min_distance": _or_bad(st.floats(0, 10), st.sampled_from([-1.0, np.nan, "7"])),
         "quality_level": _or_bad(st.floats(1e-3, 1), st.sampled_from([0.0, 1.2, np.nan])),
@@ -358,7 +359,7 @@ def tracker_params(draw):
         "method": _or_bad(st.sampled_from(["deep", "klt"]), st.sampled_from(["lk", 3])),
         "lk_params": _or_bad(st.none() | st.fixed_dictionaries({}, optional={
             "winSize": win_sizes, "maxLevel": max_levels, "criteria": criterias,
-            "flags": _or_bad(st.sampled_from([0, EIG]), st.sampled_from([INIT, -1])),
+            "flags": _or_bad(st.just(0), st.sampled_from([INIT, EIG, -1])),  # (EIG: the scores would be eigenvalues)
             "minEigThreshold": thresholds}), st.sampled_from([[1], {"winsize": (3, 3)}])),
     }.items():
         if draw(st.booleans()):

@@ -171,8 +171,8 @@ def test_bad_frames_and_parameters(short):
 
 def test_min_points_follows_max_points_unless_given():
     assert PointTracker(method="klt").min_points == 200  # the paper-loop defaults: 500 and 200
-    assert PointTracker(max_points=50, method="klt").min_points == 20  # (was an error: 200 > 50)
-    assert PointTracker(max_points=1, method="klt").min_points == 0
+    assert PointTracker(max_points=1000, method="klt").min_points == 200  # as before, wherever 200 fitted
+    assert PointTracker(max_points=50, method="klt").min_points == 50  # (was an error: 200 > 50)
     assert PointTracker(max_points=50, min_points=50, method="klt").min_points == 50
     with pytest.raises(InputError, match=r"min_points: expected an int in \[0, 50\], got 51"):
         PointTracker(max_points=50, min_points=51)

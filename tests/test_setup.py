@@ -52,3 +52,14 @@ def test_the_target_site_dirs_are_this_interpreters(setup_py):
 
     dirs = setup_py["_target_site_dirs"]()
     assert sysconfig.get_paths()["purelib"] in dirs and all(Path(d).is_dir() for d in dirs)
+
+
+def test_the_user_site_counts_outside_a_virtual_environment_only(setup_py, monkeypatch, tmp_path):
+    import site
+    import sys
+
+    monkeypatch.setattr(site, "getusersitepackages", lambda: str(tmp_path))
+    monkeypatch.setattr(sys, "base_prefix", sys.prefix)  # a plain interpreter
+    assert str(tmp_path) in setup_py["_target_site_dirs"]()
+    monkeypatch.setattr(sys, "base_prefix", sys.prefix + "-base")  # a virtual environment: its own site only
+    assert str(tmp_path) not in setup_py["_target_site_dirs"]()

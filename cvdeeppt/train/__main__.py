@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 
 from .loop import SetupError, TrainConfig, train
@@ -58,9 +59,11 @@ def main(argv=None) -> None:
                    help=f"data worker processes, 0: in the training process (default {d.workers})")
     p.add_argument("--threads", type=int, default=d.threads,
                    help="torch threads of the training process (default 0: torch's own choice)")
-    p.add_argument("--device", default=d.device, choices=["cpu", "cuda", "auto"])
+    p.add_argument("--device", default=d.device, choices=["cpu", "cuda", "auto"],
+                   help=f"where to train; auto: CUDA when available (default {d.device})")
     p.add_argument("--kitti-root", default=None, help="KITTI 2012/2015 folder with training/ to mix in")
-    p.add_argument("--kitti-share", type=_share, default=d.kitti_share)
+    p.add_argument("--kitti-share", type=_share, default=d.kitti_share,
+                   help=f"with --kitti-root: share of the pairs drawn from KITTI (default {d.kitti_share:g})")
     p.add_argument("--amp", action="store_true",
                    help="bfloat16 autocast for the tower (AMX / AVX512-BF16 CPUs, GPUs; emulated elsewhere, "
                         "several times slower than float32: warns)")
@@ -94,8 +97,9 @@ def main(argv=None) -> None:
         name, _, reason = str(e).partition(": ")
         p.error(f"argument --{name.replace('_', '-')}: {reason}")
     except KeyboardInterrupt:
-        print(f"interrupted: the checkpoint in {cfg.out} holds the steps done; the same command resumes",
-              file=sys.stderr)
+        ckpt = os.path.join(cfg.out, "checkpoint.pt")
+        print("interrupted" + (f": {ckpt} holds the steps done; the same command resumes from them"
+                               if os.path.exists(ckpt) else " before the first checkpoint"), file=sys.stderr)
         raise SystemExit(130) from None
     print(f"weights written to {path}")
 

@@ -57,6 +57,8 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if len(args.weights) < 2:  # (the function's own message names its parameter, paths)
         p.error(f"argument weights: expected at least two weights files, got {len(args.weights)}")
+    if os.path.isdir(args.out) or not args.out:  # (checked before the files are read)
+        p.error(f"argument --out: expected a file name, got {args.out!r}")
     try:
         digest = average_weights(args.weights, args.out)
     except (ValueError, WeightsError) as exc:

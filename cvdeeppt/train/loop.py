@@ -61,7 +61,7 @@ class TrainConfig:
         for name, lo in (("seed", 0), ("channels", 1), ("out_channels", 1), ("batch_pairs", 2), ("points", 1),
                          ("size", MIN_SIZE), ("workers", 0), ("threads", 0), ("leaves", 0)):
             _check(name, getattr(self, name), lo, None, integer=True)  # batch_pairs 2: stage 2's other pair
-        _check("seed", self.seed, 0, 2 ** 32 - 1, integer=True)  # (torch.manual_seed's and numpy's range)
+        _check("seed", self.seed, 0, 2 ** 64 - 1, integer=True)  # (torch.manual_seed's range)
         _check("sigma", self.sigma, 0.1, RADIUS)  # finer: the Gaussian target underflows to 0/0
         _check("checkpoint_minutes", self.checkpoint_minutes, 0, None, strict=True)
         for name in ("kitti_share", "strong_share", "blur_share", "layer_share", "flow_blur_share", "boundary_share"):
@@ -163,7 +163,7 @@ _RESUMABLE = ("steps", "minutes", "workers", "threads", "device", "out", "checkp
 
 def _resumed_config_differs(old: dict, cfg: TrainConfig) -> list[str]:
     new = asdict(cfg)
-    return [f"{k}={old[k]!r} there, {new[k]!r} now" for k in new
+    return [f"--{k.replace('_', '-')} {old[k]!r} there, {new[k]!r} now" for k in new
             if k not in _RESUMABLE and k in old and _plain(old[k]) != _plain(new[k])]
 
 
@@ -216,7 +216,10 @@ def train(cfg: TrainConfig) -> str:
     try:
         kitti = kitti_pairs(cfg.kitti_root) if cfg.kitti_root else None
     except (FileNotFoundError, ValueError) as exc:
-        raise SetupError(f"kitti_root: {exc}") from None
+        reason = str(exc)
+        named = f"--kitti-root {cfg.kitti_root!r}: "  # (kitti_pairs' own messages name the flag)
+        reason = reason[len(named):] if reason.startswith(named) else reason
+        raise SetupError(f"kitti_root: {cfg.kitti_root!r}: {reason}") from None
     try:
         os.makedirs(cfg.out, exist_ok=True)
     except OSError as exc:

@@ -95,7 +95,8 @@ def test_without_matplotlib_the_run_says_so_first_and_writes_all_but_the_plots(t
     names = {p.name for p in out.iterdir()}
     assert {"results.json", "run.json", "report.md"} <= names  # (the qualitative image is OpenCV's own drawing)
     assert not [n for n in names if n.startswith(("accuracy_", "seconds"))], names
-    assert "No plots: matplotlib is not installed" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "No accuracy or time plots: matplotlib is not installed" in report and report.count("## Plots") == 1
 
 
 def test_an_unusable_out_or_max_motion_ends_the_run_before_it_starts(tmp_path, chairs_root, capsys, monkeypatch):

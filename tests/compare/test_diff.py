@@ -92,6 +92,21 @@ def test_bad_folders_exit_2_and_name_them(tmp_path, capsys):
         assert f"{flag} {target}: expected a file in an existing folder" in captured.err and not captured.out
 
 
+def test_the_same_data_under_another_spelling_is_the_same_benchmark(tmp_path, capsys):
+    figures = {"kitti": {"all": {"deep": _flow(0.8, 0.85, 0.9, 0.7)}}}
+    runs = []
+    for name, root, options in (("a", "../data/kitti", {}), ("b", "/abs/data/kitti", {"refine": False})):
+        folder = _write_run(tmp_path / name, figures, options)
+        (folder / "run.json").write_text(json.dumps({"deep_options": options, "points": 1000, "datasets": [
+            {"name": "kitti", "root": root, "items": 1}]}))
+        runs.append(str(folder))
+    assert main(runs) == 0
+    assert "not the same benchmark" not in capsys.readouterr().err
+    (tmp_path / "b" / "run.json").write_text(json.dumps({"deep_options": {"refine": False}, "points": 500}))
+    assert main(runs) == 0
+    assert "(run.json: its points differs)" in capsys.readouterr().err
+
+
 def test_two_benchmark_runs_end_to_end(tmp_path, chairs_root):
     """Two real ``python -m compare`` runs that differ in their points; the diff reads their folders."""
     outs = []

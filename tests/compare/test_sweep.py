@@ -87,13 +87,33 @@ def test_a_sweep_runs_each_variant_once_and_resumes(tmp_path, chairs_root, capsy
     # a value the tracker refuses is found before the base run (it used to end the sweep after it)
     (["--vary", "refine=false", "--vary", "dis_fine=5"], "--vary dis_fine=5: DeepTracker: option dis_fine"),
     (["--vary", "score_threshold=-1"], "--vary score_threshold=-1: "),
-    (["--option", "neighbours=2.5", "--vary", "refine=false"], "--option neighbours=2.5: expected an integer")])
+    (["--option", "neighbours=2.5", "--vary", "refine=false"], "--option neighbours=2.5: expected an integer"),
+    (["--option", "scales=9", "--vary", "fb_check=2"], "--option: DeepTracker: option scales")])  # not the variant's
 def test_bad_sweeps_exit_2_and_say_why(tmp_path, chairs_root, capsys, monkeypatch, extra, says):
     monkeypatch.setattr("compare.sweep.compare_main", lambda argv: pytest.fail("ran a benchmark"))
     out = tmp_path / "sweep"
     assert main(["--chairs", str(chairs_root), "--out", str(out), "--no-progress", *extra]) == 2
     assert says in capsys.readouterr().err
     assert not out.exists()
+
+
+@needs_deep
+def test_an_out_that_is_a_file_exits_2(tmp_path, chairs_root, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("mine")
+    assert main(["--chairs", str(chairs_root), "--vary", "refine=false", "--out", str(afile), "--no-progress"]) == 2
+    assert "expected a folder, and that is a file" in capsys.readouterr().err and afile.read_text() == "mine"
+
+
+def test_a_recorded_run_that_evaluated_nothing_is_not_taken_for_done(tmp_path):
+    from compare.sweep import _done
+
+    folder = tmp_path / "base"
+    folder.mkdir()
+    argv = ["--chairs", "x", "--methods", "deep", "--out", str(folder), "--no-progress"]
+    (folder / "run.json").write_text(json.dumps({"command": "python -m compare " + " ".join(argv)}))
+    (folder / "results.json").write_text(json.dumps({"chairs": {}}))  # compare's exit 1: nothing evaluated
+    assert not _done(folder, argv)
 
 
 @needs_deep

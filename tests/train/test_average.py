@@ -49,4 +49,7 @@ def test_average_refuses_other_architectures_and_a_single_file(tmp_path, capsys)
     with pytest.raises(SystemExit):  # ... naming its own argument, not the function's parameter
         main([str(tmp_path / "a.pt"), "--out", str(tmp_path / "c.pt")])
     assert "argument weights: expected at least two weights files, got 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a folder as --out (a traceback from torch.save after the reading)
+        main([str(tmp_path / "a.pt"), str(tmp_path / "a.pt"), "--out", str(tmp_path)])
+    assert "argument --out: expected a file name" in capsys.readouterr().err
     assert not (tmp_path / "c.pt").exists()

@@ -151,7 +151,7 @@ def test_a_run_that_cannot_start_names_the_flag_and_makes_no_folder(tmp_path, ca
                        (["--init", str(tmp_path / "missing.pt")], "argument --init: "),
                        (["--init", str(junk)], "argument --init: "),
                        (["--kitti-root", str(tmp_path / "nokitti")], "argument --kitti-root: "),
-                       (["--seed", str(2 ** 70)], "argument --seed: expected an integer from 0 to 4294967295")):
+                       (["--seed", str(2 ** 70)], f"argument --seed: expected an integer from 0 to {2 ** 64 - 1}")):
         out = [] if "--out" in args else ["--out", str(tmp_path / "r")]
         with pytest.raises(SystemExit) as exc:
             main(out + args + ["--steps", "1,1,1"] + TINY)
@@ -177,11 +177,11 @@ def test_ctrl_c_keeps_the_steps_done_and_a_resume_asks_for_the_same_options(tmp_
     monkeypatch.setattr(loop, "_stage_step", ctrl_c_at_step_4)
     with pytest.raises(SystemExit) as exc:
         main(args)
-    assert exc.value.code == 130 and "the same command resumes" in capsys.readouterr().err
+    assert exc.value.code == 130 and "checkpoint.pt holds the steps done" in capsys.readouterr().err
     ck = torch.load(out / "checkpoint.pt", weights_only=True)
     assert ck["state"]["stage"] == 1 and ck["state"]["step"] == 3 and ck["optimizer"] is not None
     monkeypatch.setattr(loop, "_stage_step", step)
-    for other, says in ((["--seed", "7"], "seed=0 there, 7 now"), (["--lr", "0,0,0"], "lr=")):
+    for other, says in ((["--seed", "7"], "--seed 0 there, 7 now"), (["--lr", "0,0,0"], "--lr ")):
         with pytest.raises(SystemExit):
             main(args + other)
         err = capsys.readouterr().err
