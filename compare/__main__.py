@@ -135,7 +135,8 @@ def _read_all(args) -> list:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    """Run the benchmark; returns the exit status (0 ok, 1 nothing could run, 2 bad arguments)."""
+    """Run the benchmark; returns the exit status (0 ok, 1 nothing could run, 2 bad arguments, 130
+    interrupted)."""
     args = build_parser().parse_args(argv)
     handler = _TqdmHandler()
     handler.setFormatter(logging.Formatter("compare: %(levelname)s: %(message)s"))
@@ -144,6 +145,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     _log.propagate = False
     try:
         return _run(args, argv)
+    except KeyboardInterrupt:  # Ctrl-C: a line, not a traceback (the results are written at the end only)
+        _log.error("interrupted: no results written")
+        return 130
     finally:
         _log.removeHandler(handler)
         _log.propagate = True

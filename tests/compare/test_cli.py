@@ -114,6 +114,17 @@ def test_an_unusable_out_or_max_motion_ends_the_run_before_it_starts(tmp_path, c
     assert not ran and afile.read_text() == "mine" and not (tmp_path / "o").exists()
 
 
+def test_ctrl_c_is_one_line_and_exit_130(tmp_path, chairs_root, capsys, monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("compare.__main__.evaluate", interrupted)
+    argv = ["--chairs", str(chairs_root), "--methods", "klt", "--out", str(tmp_path / "o"), "--no-progress"]
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    assert "interrupted: no results written" in err and "Traceback" not in err
+
+
 def test_nothing_evaluated_exits_1_and_an_earlier_runs_plots_go(tmp_path, capsys):
     from .helpers import write_kitti_fixture
     root = write_kitti_fixture(tmp_path / "kitti")
