@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import platform
 import shlex
 import sys
@@ -25,7 +24,7 @@ from .benchmark import evaluate, load_methods
 from .datasets import DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, write_default
 from .methods import (DEFAULT_METHODS, LK_PARAMS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable,
                       options_json, parse_deep_options, set_deep_options, set_deep_weights)
-from .report import NO_PLOTS, markdown_tables, plots_available, write_outputs
+from .report import NO_PLOTS, make_out_folder, markdown_tables, plots_available, write_outputs
 
 __all__ = ["main", "build_parser", "DEFAULT_POINTS", "DEFAULT_POINTS_EMBEDDED"]
 
@@ -240,17 +239,9 @@ def _run(args, argv) -> int:
 def _run_with(args, argv, t0, given, points, weights, options) -> int:
     # the last argument checked, once the others passed (a bad one leaves no folder); made now, so that a
     # folder that cannot be written ends the run before it starts, not after it
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        _log.error("--out %s: expected a folder, and that is a file", args.out)
-        return 2
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        _log.error("--out %s: cannot make that folder (%s)", args.out, e.strerror or e)
-        return 2
-    if not os.access(out, os.W_OK | os.X_OK):
-        _log.error("--out %s: cannot write into that folder", args.out)
+    why = make_out_folder(args.out)
+    if why:
+        _log.error("--out %s: %s", args.out, why)
         return 2
     methods, unavailable = load_methods(args.methods)
     if not methods:

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
-from typing import Dict, List, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -34,6 +35,21 @@ PAPER_MIS = {
 }
 #: A point is drawn green (correct) in the qualitative figure within this many px of the truth.
 CORRECT_PX = 3.0
+
+
+def make_out_folder(out: Path | str) -> Optional[str]:
+    """Make the results folder ``out`` (and its parents) now, before a run: None when it is there and
+    writable, else why not, in words for an ``--out`` message (the folder is then neither made nor changed)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        return "expected a folder, and that is a file"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        return f"cannot make that folder ({e.strerror or e})"
+    if not os.access(out, os.W_OK | os.X_OK):
+        return "cannot write into that folder"
+    return None
 
 
 def _clean(v):

@@ -43,6 +43,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .datasets.synthetic import render_kitti_pair
+from .report import make_out_folder
 from . import methods as _methods
 from .methods import (LK_PARAMS, PACKAGED_MODELS, MethodUnavailable, get_method, options_json, parse_deep_options,
                       set_deep_options)
@@ -328,10 +329,10 @@ def _base_image(kitti: Optional[str]) -> Optional[np.ndarray]:
         return None
     paths = sorted(Path(kitti).glob("**/image_2/*_10.png"))
     if not paths:
-        raise SystemExit(f"--kitti: no image_2/*_10.png under {kitti}")
+        raise ValueError(f"--kitti: no image_2/*_10.png under {kitti}")
     img = cv2.imread(str(paths[0]), cv2.IMREAD_GRAYSCALE)
     if img is None:  # (not the rendered frames instead, without a word)
-        raise SystemExit(f"--kitti: cannot read {paths[0]} as an image")
+        raise ValueError(f"--kitti: cannot read {paths[0]} as an image")
     return img
 
 
@@ -377,24 +378,22 @@ def _main_with_lk(args, options) -> int:
             print(f"--option: {e}", file=sys.stderr)
             return 2
     try:
-        out = Path(args.out)  # the last argument checked (a bad one leaves no folder); made now, before any timing
         try:
-            if out.exists() and not out.is_dir():
-                raise OSError(f"{args.out} is a file")
-            out.mkdir(parents=True, exist_ok=True)
-            if not os.access(out, os.W_OK | os.X_OK):
-                raise OSError("cannot write into it")
-        except OSError as e:
-            print(f"--out {args.out}: expected a folder it can write into ({getattr(e, 'strerror', None) or e})",
-                  file=sys.stderr)
+            base = _base_image(args.kitti)
+        except ValueError as e:
+            print(e, file=sys.stderr)
             return 2
-        return _main(args, options)
+        why = make_out_folder(args.out)  # checked last (a bad argument leaves no folder); made before any timing
+        if why:
+            print(f"--out {args.out}: {why}", file=sys.stderr)
+            return 2
+        return _main(args, options, base)
     finally:
         if options:
             set_deep_options(None)  # later callers of compare.methods get the defaults
 
 
-def _main(args, options) -> int:
+def _main(args, options, base: Optional[np.ndarray]) -> int:
     try:
         methods = {m: get_method(m) for m in METHODS}
     except MethodUnavailable as e:
@@ -405,7 +404,6 @@ def _main(args, options) -> int:
     repeats = 1 if args.quick else args.repeats
     sizes = SIZES[:2] if args.quick else SIZES
     counts = POINTS[:2] if args.quick else POINTS
-    base = _base_image(args.kitti)
     machine = {"cpu": platform.processor() or platform.machine(), "cores": _cores(),
                "torch_threads": torch.get_num_threads(), "cv2_threads": cv2.getNumThreads(),
                "torch": torch.__version__, "opencv": cv2.__version__, "python": platform.python_version()}

@@ -36,6 +36,7 @@ from .__main__ import build_parser as compare_parser
 from .__main__ import main as compare_main
 from .diff import differences, load_run, markdown
 from .methods import options_json, parse_deep_options
+from .report import make_out_folder
 
 __all__ = ["main", "build_parser", "variant_folder", "read_variants"]
 
@@ -172,10 +173,11 @@ def main(argv: Optional[List[str]] = None) -> int:
             print(f"{source} {' '.join(words)}: given twice (or it names the base run's folder)", file=sys.stderr)
             return 2
         runs.append((name, words))
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        print(f"--out {args.out}: expected a folder, and that is a file", file=sys.stderr)
+    why = make_out_folder(args.out)
+    if why:
+        print(f"--out {args.out}: {why}", file=sys.stderr)
         return 2
+    out = Path(args.out)
     for name, words in tqdm(runs, unit="run", disable=args.no_progress, leave=False, file=sys.stderr):
         folder = out / name
         run_argv = list(rest) + [a for kv in words for a in ("--option", kv)] + ["--out", str(folder), "--no-progress"]

@@ -138,12 +138,17 @@ def test_an_unusable_out_or_kitti_image_ends_the_run_before_any_timing(tmp_path,
     monkeypatch.setattr(speed, "_time_sequence", lambda *a, **k: pytest.fail("timed something"))
     afile = tmp_path / "afile.txt"
     afile.write_text("mine")
-    for out in (afile, afile / "sub"):
+    for out, why in ((afile, "expected a folder, and that is a file"), (afile / "sub", "cannot make that folder")):
         assert speed.main(["--quick", "--out", str(out)]) == 2
-        assert f"--out {out}: expected a folder it can write into" in capsys.readouterr().err
+        assert f"--out {out}: {why}" in capsys.readouterr().err
     assert afile.read_text() == "mine"
-    junk = tmp_path / "kitti" / "training" / "image_2" / "000000_10.png"
+    kitti = tmp_path / "kitti"
+    kitti.mkdir()
+    assert speed.main(["--quick", "--kitti", str(kitti), "--out", str(tmp_path / "o")]) == 2
+    assert f"--kitti: no image_2/*_10.png under {kitti}" in capsys.readouterr().err
+    junk = kitti / "training" / "image_2" / "000000_10.png"
     junk.parent.mkdir(parents=True)
     junk.write_bytes(b"not a png")  # (the rendered frames used to stand in for it, without a word)
-    with pytest.raises(SystemExit, match="--kitti: cannot read .*000000_10.png as an image"):
-        speed.main(["--quick", "--kitti", str(tmp_path / "kitti"), "--out", str(tmp_path / "o")])
+    assert speed.main(["--quick", "--kitti", str(kitti), "--out", str(tmp_path / "o")]) == 2
+    assert "--kitti: cannot read" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # (a bad --kitti used to leave an empty --out folder)

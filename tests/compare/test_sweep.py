@@ -98,11 +98,13 @@ def test_bad_sweeps_exit_2_and_say_why(tmp_path, chairs_root, capsys, monkeypatc
 
 
 @needs_deep
-def test_an_out_that_is_a_file_exits_2(tmp_path, chairs_root, capsys):
+def test_an_out_that_is_a_file_or_under_one_exits_2(tmp_path, chairs_root, capsys):
     afile = tmp_path / "afile"
     afile.write_text("mine")
-    assert main(["--chairs", str(chairs_root), "--vary", "refine=false", "--out", str(afile), "--no-progress"]) == 2
-    assert "expected a folder, and that is a file" in capsys.readouterr().err and afile.read_text() == "mine"
+    for out, says in ((afile, "expected a folder, and that is a file"), (afile / "sub", "cannot make that folder")):
+        # (one under a file was a NotADirectoryError traceback when the base run's folder was made)
+        assert main(["--chairs", str(chairs_root), "--vary", "refine=false", "--out", str(out), "--no-progress"]) == 2
+        assert f"--out {out}: {says}" in capsys.readouterr().err and afile.read_text() == "mine"
 
 
 def test_a_recorded_run_that_evaluated_nothing_is_not_taken_for_done(tmp_path):
