@@ -221,10 +221,15 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         the centre of the top-left pixel. Not modified.
     nextPts : ndarray, optional
         With ``cv2.OPTFLOW_USE_INITIAL_FLOW`` in ``flags``: the initial guesses, the same size as
-        ``prevPts`` (required then). When it is a float32 array of prevPts' shape it is also the
-        output buffer, as in cv2.
+        ``prevPts`` (required then), in any of the three layouts. As in cv2 it is also the output
+        buffer (written and returned) when it is a writable float32 array of prevPts' shape, of either
+        ``(N, 1, 2)`` or ``(1, N, 2)`` where prevPts has one of those, or, holding the guesses, of any of
+        the three layouts; else a new array of prevPts' shape is returned. Anything but None or an array
+        is refused, as cv2 refuses it.
     status, err : ndarray, optional
-        Output buffers ``(N, 1)`` uint8 / float32, written when given with that shape and dtype.
+        Output buffers, uint8 / float32 of shape ``(N,)``, ``(1, N)``, ``(N, 1)`` or ``(N, 1, 1)``:
+        written and returned where they are writable and have such a shape and the dtype (as cv2); else
+        new ``(N, 1)`` arrays are returned.
     winSize : (int, int)
         Both sides in [3, 1024]. Window of the final Lucas-Kanade refinement (seeded by the deep
         estimate, kept only where it moves the point at most 24 px and tracks back to within 0.75 px
@@ -303,22 +308,27 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     win = _win_size(winSize)
     crit = _criteria(criteria)
     min_eig = _min_eig(minEigThreshold)
+    for name, buffer in (("nextPts", nextPts), ("status", status), ("err", err)):
+        if buffer is not None and not isinstance(buffer, np.ndarray):  # (cv2 refuses these too)
+            raise InputError(f"{name}: expected None or a numpy array (an output buffer), got {_describe(buffer)}")
+    initial = bool(flags & cv2.OPTFLOW_USE_INITIAL_FLOW)
+    _check_model_device(model, device)
+    if len(pts) == 0:  # (cv2 neither reads nor needs the guesses then)
+        return None, None, None
     guess = None
-    if flags & cv2.OPTFLOW_USE_INITIAL_FLOW:
+    if initial:
         if nextPts is None:
             raise InputError("nextPts: expected the initial guesses (flags has OPTFLOW_USE_INITIAL_FLOW), got None")
         guess = _points("nextPts", nextPts).reshape(-1, 2)
         if len(guess) != len(pts):
             raise InputError(f"nextPts: expected {len(pts)} points (as prevPts) with OPTFLOW_USE_INITIAL_FLOW, "
                              f"got {len(guess)}")
-    _check_model_device(model, device)
-    if len(pts) == 0:
-        return None, None, None
     tracker = get_tracker(model, device)
     prev, nxt = _to_gray(prev_img), _to_gray(next_img)
+    colour = prev_img.ndim == 3 and prev_img.shape[2] > 1  # cv2's texture measure sums over the channels
     result = tracker.track(
         prev, nxt, pts, None if guess is None else guess.copy(), level, win, crit, min_eig,
-        min_eigenvalues=bool(flags & cv2.OPTFLOW_LK_GET_MIN_EIGENVALS))
+        min_eigenvalues=bool(flags & cv2.OPTFLOW_LK_GET_MIN_EIGENVALS), prev_image=prev_img if colour else None)
     n = len(pts)
     out_pts = result.points.reshape(pts_in.shape)
     out_status = result.found.astype(np.uint8).reshape(n, 1)
@@ -327,14 +337,27 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     else:
         out_err = np.where(result.found | (result.score > 0), 1.0 - result.score, 0.0).astype(np.float32)
         out_err = out_err.reshape(n, 1)
-    return (_into(nextPts, out_pts), _into(status, out_status), _into(err, out_err))
+    # the buffers cv2 writes in place (and returns): for the points, one of prevPts' shape, or of either
+    # (N, 1, 2) / (1, N, 2) where prevPts has one of those, or, holding the guesses, any of the three
+    # layouts; for status and err, (N,), (1, N), (N, 1) or (N, 1, 1)
+    layouts = {(n, 2), (n, 1, 2), (1, n, 2)}
+    if initial:
+        pts_shapes = layouts
+    elif pts_in.shape in ((n, 1, 2), (1, n, 2)):
+        pts_shapes = {(n, 1, 2), (1, n, 2)}
+    else:
+        pts_shapes = {pts_in.shape}
+    vector_shapes = {(n,), (1, n), (n, 1), (n, 1, 1)}
+    return (_into(nextPts, out_pts, pts_shapes), _into(status, out_status, vector_shapes),
+            _into(err, out_err, vector_shapes))
 
 
-def _into(buffer, value: np.ndarray) -> np.ndarray:
-    """Write ``value`` into a caller's output buffer when it fits exactly (as cv2), else return it."""
-    if isinstance(buffer, np.ndarray) and buffer.shape == value.shape and buffer.dtype == value.dtype \
+def _into(buffer, value: np.ndarray, shapes) -> np.ndarray:
+    """Write ``value`` into a caller's output buffer where cv2 would (a writable array of one of ``shapes``
+    and ``value``'s dtype) and return the buffer; else return ``value``."""
+    if isinstance(buffer, np.ndarray) and buffer.shape in shapes and buffer.dtype == value.dtype \
             and buffer.flags.writeable:
-        buffer[...] = value
+        buffer[...] = value.reshape(buffer.shape)
         return buffer
     return value
 
@@ -359,13 +382,14 @@ def goodFeaturesToTrackDeep(image, maxCorners, qualityLevel, minDistance, corner
         In (0, 1]: relative to the best trackability of the image.
     minDistance : float
         Finite, ``>= 0``: minimum Euclidean distance between returned points, px.
-    corners : ignored
+    corners : None or ndarray, ignored
         Kept for cv2's positional order; the result is always a new array.
     mask : ndarray, optional
         ``(H, W)`` or ``(H, W, 1)`` uint8 or bool, the image's size; points only where it is non-zero.
-    blockSize, useHarrisDetector, k, gradientSize : accepted and ignored
+    blockSize, useHarrisDetector, k, gradientSize : checked as cv2 checks them, then ignored
         The learned detector replaces the structure tensor (``gradientSize``, keyword only here, is the
-        keyword of cv2's second overload).
+        keyword of cv2's second overload). ``blockSize`` an int >= 1, ``useHarrisDetector`` a bool (or
+        an int, or None), ``k`` a float, ``gradientSize`` an int.
     model, device
         As for :func:`calcOpticalFlowDeep`.
 
@@ -389,6 +413,16 @@ def goodFeaturesToTrackDeep(image, maxCorners, qualityLevel, minDistance, corner
         raise InputError(f"minDistance: expected a finite float >= 0, got {min_dist}")
     if mask is not None:
         mask = _mask(mask, gray.shape)
+    # the arguments the learned detector does not use are still checked as cv2 checks them: a typo such as
+    # blockSize="3" is an error, not a silent no-op
+    if corners is not None and not isinstance(corners, np.ndarray):
+        raise InputError(f"corners: expected None or a numpy array (an output buffer), got {_describe(corners)}")
+    _int("blockSize", blockSize, 1, _INT_MAX)
+    if useHarrisDetector is not None and not (_is_int(useHarrisDetector)
+                                              or isinstance(useHarrisDetector, (bool, np.bool_))):
+        raise InputError(f"useHarrisDetector: expected a bool, got {_describe(useHarrisDetector)}")
+    _real("k", k)
+    _int("gradientSize", gradientSize, -_INT_MAX - 1, _INT_MAX)
     _check_model_device(model, device)
     prob = get_tracker(model, device).trackability(gray)
     return _select(prob, max_corners, quality, min_dist, mask)

@@ -916,7 +916,8 @@ class DeepTracker:
     def track(self, prev_gray: np.ndarray, next_gray: np.ndarray, points: np.ndarray,
               guess: np.ndarray | None = None, max_level: int = 3, win_size=(21, 21),
               criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01),
-              min_eig_threshold: float = 1e-4, min_eigenvalues: bool = False) -> TrackResult:
+              min_eig_threshold: float = 1e-4, min_eigenvalues: bool = False,
+              prev_image: np.ndarray | None = None) -> TrackResult:
         """Track ``points`` (N, 2) float (x, y) from ``prev_gray`` to ``next_gray`` (H, W) uint8.
 
         ``guess`` (N, 2) seeds the search (default: no motion). Points that are not finite or lie
@@ -947,12 +948,24 @@ class DeepTracker:
         (NCC), or its motion is nearer its found neighbours', ``dis_agree``), unless either patch holds
         saturated pixels (``dis_saturation``); its ``found`` and score stay.
         ``min_eigenvalues`` is accepted for callers that ask for ``min_eig``; it is always computed.
+        ``prev_image``: frame t as the caller has it, ``(H, W)`` or ``(H, W, C)`` uint8 (C 1, 3 or 4) of
+        ``prev_gray``'s size, on which the minimum-eigenvalue measure is taken instead (cv2 sums it over
+        the channels of a colour image; ``prev_gray`` is still what is tracked).
         Bad arguments raise :class:`~cvdeeppt.InputError`.
         """
         max_level, win_size, criteria, min_eig_threshold = self._check_track(
             prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold)
+        if prev_image is not None:
+            from .api import InputError, _describe
+
+            if not (isinstance(prev_image, np.ndarray) and prev_image.dtype == np.uint8
+                    and prev_image.shape[:2] == prev_gray.shape
+                    and (prev_image.ndim == 2 or (prev_image.ndim == 3 and prev_image.shape[2] in (1, 3, 4)))):
+                raise InputError(f"prev_image: expected None or a uint8 image of prev_gray's size {prev_gray.shape} "
+                                 f"with 1, 3 or 4 channels, got {_describe(prev_image)}")
+            prev_image = np.ascontiguousarray(prev_image)
         return self._track(prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold,
-                           fb=True)
+                           fb=True, prev_image=prev_image)
 
     def _check_track(self, prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold):
         from .api import InputError, _criteria, _describe, _int, _min_eig, _win_size
@@ -972,7 +985,7 @@ class DeepTracker:
                 _min_eig(min_eig_threshold))
 
     def _track(self, prev_gray, next_gray, points, guess, max_level, win_size, criteria, min_eig_threshold,
-               fb: bool) -> TrackResult:
+               fb: bool, prev_image: np.ndarray | None = None) -> TrackResult:
         h, w = prev_gray.shape
         n = len(points)
         pts = points.astype(np.float64)
@@ -996,7 +1009,10 @@ class DeepTracker:
         est, sc, on_border = self._deep_any(prev_gray, next_gray, p, initial, top, win_size, criteria,
                                             keep_initial=fb)
         min_eig = np.zeros(n, np.float32)
-        eig = self._min_eig(prev_gray, next_gray, p, win_size, min_eig_threshold)
+        if prev_image is None:
+            eig = self._min_eig(prev_gray, next_gray, p, win_size, min_eig_threshold)
+        else:  # (the measure does not look at frame t+1: cv2 wants it of frame t's type)
+            eig = self._min_eig(prev_image, prev_image, p, win_size, min_eig_threshold)
         min_eig[idx] = eig
         if self.options["neighbours"] > 0:
             trusted = self._reliable(sc, on_border, eig, min_eig_threshold)
@@ -1261,7 +1277,8 @@ class DeepTracker:
         ``trust_threshold``: a trusted match; ``score_threshold``: the status, before the image bounds
         and the backward check)."""
         threshold = self.options["trust_threshold"] if threshold is None else threshold
-        return ~on_border & (sc >= threshold) & (eig >= min_eig_threshold)
+        # (in float64: a threshold past float32's range, which cv2 takes, is not cast to it)
+        return ~on_border & (sc >= threshold) & (eig >= np.float64(min_eig_threshold))
 
     def _neighbour_search(self, prev_gray, next_gray, p, est, sc, on_border, trusted, win_size, criteria):
         """A second level-0 search where the neighbours' motion points 2 px or more elsewhere.

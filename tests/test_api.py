@@ -1,4 +1,6 @@
 """The cv2 contract: layouts, dtypes, empty input, flags, errors, buffers, detector parity."""
+import warnings
+
 import cv2
 import numpy as np
 import pytest
@@ -73,6 +75,119 @@ def test_output_buffers_are_written_like_cv2(pair):
     buf_pts, buf_st, buf_err = np.zeros_like(pts), np.zeros((2, 1), np.uint8), np.zeros((2, 1), np.float32)
     out = calcOpticalFlowDeep(prev, nxt, pts, buf_pts, buf_st, buf_err)
     assert out[0] is buf_pts and out[1] is buf_st and out[2] is buf_err
+
+
+LAYOUTS = [(3, 2), (3, 1, 2), (1, 3, 2)]
+
+
+@pytest.mark.parametrize("initial", [False, True])
+@pytest.mark.parametrize("buffer_shape", LAYOUTS + [(6,)])
+@pytest.mark.parametrize("pts_shape", LAYOUTS)
+def test_a_points_buffer_is_written_where_cv2_writes_it(pair, pts_shape, buffer_shape, initial):
+    # (only a buffer of prevPts' exact shape was written; a guess laid out otherwise came back unrefined)
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [100, 70]])
+    flags = cv2.OPTFLOW_USE_INITIAL_FLOW if initial else 0
+    results = []
+    for flow in (cv2.calcOpticalFlowPyrLK, calcOpticalFlowDeep):
+        buf = (pts + np.float32([2.5, -1.5])).reshape(buffer_shape)
+        try:
+            out = flow(prev, nxt, pts.reshape(pts_shape), buf, flags=flags)[0]
+        except (cv2.error, InputError):
+            results.append("raises")
+            continue
+        results.append((out is buf, out.shape))
+        if out is buf:
+            np.testing.assert_allclose(buf.reshape(-1, 2), pts + np.float32([2.5, -1.5]), atol=0.5)
+    assert results[1] == results[0]
+
+
+@pytest.mark.parametrize("shape", [(3,), (1, 3), (3, 1), (3, 1, 1), (1, 1, 3), (4,)])
+@pytest.mark.parametrize("dtype", [np.uint8, np.int32, np.float32, np.float64])
+def test_status_and_err_buffers_are_written_where_cv2_writes_them(pair, shape, dtype):
+    # (only (N, 1) ones were written: an (N,) status buffer stayed as it was)
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [100, 70]])
+    got = []
+    for flow in (cv2.calcOpticalFlowPyrLK, calcOpticalFlowDeep):
+        st, er = np.full(shape, 7, dtype), np.full(shape, 7, dtype)
+        _, s, e = flow(prev, nxt, pts, None, st, er)
+        got.append((s is st, s.shape, s.dtype, e is er, e.shape, e.dtype))
+        if s is st:
+            assert set(st.ravel().tolist()) <= {0, 1}
+    assert got[1] == got[0]
+
+
+def test_output_arguments_that_are_not_arrays_are_refused_as_cv2_refuses_them(pair):
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50]])
+    for name, kwargs in (("nextPts", dict(nextPts="abc")), ("status", dict(status=[0, 0])),
+                         ("err", dict(err="x"))):
+        with pytest.raises(cv2.error):
+            cv2.calcOpticalFlowPyrLK(prev, nxt, pts, **kwargs)
+        with pytest.raises(InputError, match=f"{name}: expected None or a numpy array"):
+            calcOpticalFlowDeep(prev, nxt, pts, **kwargs)
+
+
+def test_empty_points_with_initial_flow_and_no_guesses_return_nones_as_cv2(pair):
+    # (an InputError asked for the guesses that cv2 never reads then: a loop whose tracks had all died raised)
+    prev, nxt = pair
+    empty = np.zeros((0, 1, 2), np.float32)
+    flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    assert cv2.calcOpticalFlowPyrLK(prev, nxt, empty, None, flags=flags) == (None, None, None)
+    assert calcOpticalFlowDeep(prev, nxt, empty, None, flags=flags) == (None, None, None)
+
+
+def test_a_min_eig_threshold_past_float32_warns_of_nothing(pair):
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # (an overflow in a float32 cast was a RuntimeWarning from the tracker)
+        for threshold in (1e308, -1e308):
+            st = calcOpticalFlowDeep(prev, nxt, pts, None, minEigThreshold=threshold)[1]
+            ref = cv2.calcOpticalFlowPyrLK(prev, nxt, pts, None, minEigThreshold=threshold)[1]
+            assert (st == 0).all() if threshold > 0 else True
+            assert (st <= ref).all()
+
+
+def test_on_colour_images_the_texture_measure_is_cv2s_on_every_channel(pair):
+    # (it was measured on the grey conversion: a third of cv2's on a grey frame stored as BGR)
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [100, 70], [40, 30]])
+    flags = cv2.OPTFLOW_LK_GET_MIN_EIGENVALS
+    grey = calcOpticalFlowDeep(prev, nxt, pts, None, flags=flags)[2]
+    for code in (cv2.COLOR_GRAY2BGR, cv2.COLOR_GRAY2BGRA):
+        a, b = cv2.cvtColor(prev, code), cv2.cvtColor(nxt, code)
+        ref = cv2.calcOpticalFlowPyrLK(a, b, pts, None, flags=flags)[2]
+        err = calcOpticalFlowDeep(a, b, pts, None, flags=flags)[2]
+        np.testing.assert_allclose(err, ref, rtol=1e-5)
+        np.testing.assert_allclose(err, 3 * grey, rtol=1e-4)
+        # a threshold between the grey measure and cv2's colour one keeps the points, as cv2 does
+        threshold = float(np.median(2 * grey))
+        st = calcOpticalFlowDeep(a, b, pts, None, minEigThreshold=threshold)[1]
+        assert (st.ravel() == cv2.calcOpticalFlowPyrLK(a, b, pts, None, minEigThreshold=threshold)[1].ravel()).all()
+        assert st.sum() > calcOpticalFlowDeep(prev, nxt, pts, None, minEigThreshold=threshold)[1].sum()
+
+
+@pytest.mark.parametrize("kwargs", [dict(corners="x"), dict(corners=[1, 2]), dict(blockSize="3"), dict(blockSize=1.5),
+                                    dict(blockSize=0), dict(blockSize=-1), dict(useHarrisDetector="x"), dict(k="x"),
+                                    dict(gradientSize="x"), dict(gradientSize=1.5)])
+def test_the_detectors_unused_arguments_are_checked_as_cv2_checks_them(pair, kwargs):
+    img = pair[0]
+    name = next(iter(kwargs))
+    with pytest.raises(cv2.error):
+        cv2.goodFeaturesToTrack(img, 10, 0.01, 5, **({"mask": None, "blockSize": 3} if name == "gradientSize" else {}),
+                                **kwargs)
+    with pytest.raises(InputError, match=f"^{name}: expected"):
+        goodFeaturesToTrackDeep(img, 10, 0.01, 5, **kwargs)
+
+
+def test_the_detectors_unused_arguments_take_what_cv2_takes(pair):
+    img = pair[0]
+    for kwargs in (dict(useHarrisDetector=2), dict(useHarrisDetector=None), dict(k=float("nan")), dict(k=-1.0),
+                   dict(corners=np.zeros((5, 1, 2), np.float32)), dict(blockSize=np.int64(7))):
+        assert cv2.goodFeaturesToTrack(img, 10, 0.01, 5, **kwargs) is not None
+        assert goodFeaturesToTrackDeep(img, 10, 0.01, 5, **kwargs) is not None
 
 
 def test_min_eigenvalue_flag_returns_klt_measure(pair):
