@@ -5,9 +5,11 @@ index (``0``). The annotated video draws each live track's recent path (green, a
 the points lost in that frame (red); the CSV has one row per live track per frame:
 ``frame,track,x,y,score`` ((x, y) pixels, (0, 0) the centre of the top-left pixel).
 
-Exit status: 0 all input processed; 1 stopped early on an unreadable frame (the outputs written so
-far are complete and valid); 2 unusable input or arguments (no frame written); 130 interrupted
-(Ctrl-C; the outputs written so far are complete and valid).
+Exit status: 0 all input processed; 1 stopped early on an unreadable frame, or a video that ends
+before the frame count its header gives (the outputs written so far are complete and valid); 2
+unusable input or arguments (no frame written; existing outputs left as they were); 130 interrupted
+(Ctrl-C; the outputs written so far are complete and valid). With --scale, the CSV's coordinates are
+those of the resized frames.
 """
 from __future__ import annotations
 
@@ -89,10 +91,15 @@ class _Source:
                     raise InputEndedEarly(f"cannot read image '{f}'")
                 yield img
         else:
+            read = 0
             while True:
                 ok, img = self._cap.read()
                 if not ok or img is None:
+                    if self.count is not None and read < self.count:  # a truncated or damaged file, not its end
+                        raise InputEndedEarly(f"frame {read} could not be decoded, and the video's header gives "
+                                              f"{self.count} frames")
                     return
+                read += 1
                 yield img
 
     def close(self) -> None:
@@ -224,24 +231,33 @@ def track(args: argparse.Namespace) -> int:
             return _fail(f"--scale: {args.scale:g} would make the {w}x{h} frames {w * args.scale:.4g}x"
                          f"{h * args.scale:.4g} px, which OpenCV cannot resize them to ({type(exc).__name__}: "
                          f"{str(exc).strip().splitlines()[-1][:200]})", 2)
-        if args.out and not Path(args.out).parent.is_dir():  # (before the CSV is opened, and so emptied)
+        # every output is checked before any is opened (opening empties a file): an exit 2 leaves them as they were
+        if args.out and args.csv and os.path.realpath(args.out) == os.path.realpath(args.csv):
+            return _fail(f"--out and --csv: expected two files, got '{args.out}' for both", 2)
+        if args.out and not Path(args.out).parent.is_dir():
             return _fail(f"cannot write --out '{args.out}': no folder '{Path(args.out).parent}'", 2)
         if args.csv:
-            try:
-                csv_file = open(args.csv, "w", newline="", encoding="utf-8")
-            except OSError as exc:
-                return _fail(f"cannot write --csv '{args.csv}': {exc.strerror or exc}", 2)
-            rows = csv.writer(csv_file)
-            rows.writerow(["frame", "track", "x", "y", "score"])
+            why = _unwritable(Path(args.csv))
+            if why:
+                return _fail(f"cannot write --csv '{args.csv}': {why}", 2)
         if args.out:
             suffix = Path(args.out).suffix.lower()
             fourcc = cv2.VideoWriter_fourcc(*_FOURCC.get(suffix, "mp4v"))
             fps = args.fps or source.fps or 25.0
             h, w = first.shape[:2]
+            if Path(args.out).is_dir():
+                return _fail(f"cannot write --out '{args.out}': that is a folder", 2)
             writer = cv2.VideoWriter(args.out, fourcc, fps, (w, h), True)
             if not writer.isOpened():
                 return _fail(f"cannot write --out '{args.out}': OpenCV has no writer for '{suffix or args.out}' "
                              f"at {w}x{h} px and {fps:g} fps here (try .avi or .mp4)", 2)
+        if args.csv:
+            try:
+                csv_file = open(args.csv, "w", newline="", encoding="utf-8")
+            except OSError as exc:  # (checked above: a race with another process)
+                return _fail(f"cannot write --csv '{args.csv}': {exc.strerror or exc}", 2)
+            rows = csv.writer(csv_file)
+            rows.writerow(["frame", "track", "x", "y", "score"])
         total = source.count if args.max_frames is None else min(source.count or args.max_frames, args.max_frames)
         bar = _progress(total, not args.no_progress)
         frame = first
@@ -294,6 +310,19 @@ def track(args: argparse.Namespace) -> int:
             if path:
                 print(f"wrote {name} {path}")
     return status
+
+
+def _unwritable(path: Path) -> str | None:
+    """Why ``path`` cannot be written as a new or replaced file (None where it can), without opening it."""
+    if path.is_dir():
+        return "that is a folder"
+    if not path.parent.is_dir():
+        return f"no folder '{path.parent}'"
+    if path.exists() and not os.access(path, os.W_OK):
+        return "permission denied"
+    if not path.exists() and not os.access(path.parent, os.W_OK | os.X_OK):
+        return f"permission denied in '{path.parent}'"
+    return None
 
 
 def _resize(frame: np.ndarray, scale: float) -> np.ndarray:

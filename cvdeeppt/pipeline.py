@@ -94,7 +94,8 @@ class PointTracker:
         that Deep-PT's status already includes (``DeepTracker`` option ``fb_check``), so it is only
         worth it with another threshold or with KLT.
     fb_threshold : float
-        Largest allowed forward-backward distance, px (max over x and y, as lk_track).
+        Finite, > 0: a point is kept where its forward-backward distance (max over x and y, px) is
+        under it, as lk_track's ``d < 1``.
     history : int or None
         Entries kept per track in :attr:`histories` (the last ``history``); ``None`` keeps all.
     method : "deep" or "klt"
@@ -143,6 +144,9 @@ class PointTracker:
             raise InputError(f"fb_check: expected a bool, got {_describe(fb_check)}")
         self.fb_check = bool(fb_check)
         self.fb_threshold = _float("fb_threshold", fb_threshold, 0.0)
+        if self.fb_threshold == 0:  # (kept where d < fb_threshold, as lk_track's d < 1: 0 would drop every point)
+            raise InputError("fb_threshold: expected a finite float > 0 (points are kept where they return within "
+                             "less than it), got 0.0")
         self.history = None if history is None else api._int("history", history, 0)
         if not isinstance(method, str) or method not in _METHODS:
             raise InputError(f"method: expected one of {_METHODS}, got {_describe(method)}")
@@ -163,7 +167,9 @@ class PointTracker:
 
     # -- state -------------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget every track and the previous frame (track ids keep increasing)."""
+        """Forget every track and the previous frame (track ids keep increasing): the next frame starts
+        afresh, and may have another size. The tracks alive now are not reported in :attr:`lost`; read
+        :attr:`histories` first to keep them."""
         self._prev: np.ndarray | None = None
         self._ids = np.zeros(0, np.int64)
         self._pts = np.zeros((0, 2), np.float32)
@@ -229,8 +235,8 @@ class PointTracker:
         if np.shares_memory(gray, frame):  # keep our own copy: callers reuse their frame buffers
             gray = gray.copy()
         if self._prev is not None and gray.shape != self._prev.shape:
-            raise InputError(f"frame: expected the size of the previous frames {self._prev.shape}, "
-                             f"got {_describe(frame)}")
+            raise InputError(f"frame: expected the size of the previous frames {self._prev.shape} (reset() "
+                             f"first to start afresh at another size), got {_describe(frame)}")
         self._frame_index += 1
         self.lost = Tracks.empty()
         self.lost_histories = {}

@@ -92,6 +92,71 @@ def test_video_file_input_with_klt(frames, tmp_path):
     assert len(_video_frames(out)) == 6
 
 
+def test_a_truncated_video_exits_1_with_the_frames_it_held(frames, tmp_path, capsys):
+    # (its unreadable frames were taken for the end of the file: exit 0, "all input processed")
+    src = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(src), cv2.VideoWriter_fourcc(*"MJPG"), 10, (128, 96))
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    cap = cv2.VideoCapture(str(src))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == len(frames)  # the header the check relies on
+    cap.release()
+
+    real = cv2.VideoCapture
+
+    class Truncated:  # the file's header, and its first 3 frames only (a wrapper: a subclass of OpenCV's
+        def __init__(self, *args):  # class corrupted the heap, a segmentation fault in later tests)
+            self.cap, self.left = real(*args), 3
+
+        def isOpened(self):
+            return self.cap.isOpened()
+
+        def get(self, prop):
+            return self.cap.get(prop)
+
+        def read(self):
+            self.left -= 1
+            return self.cap.read() if self.left >= 0 else (False, None)
+
+        def release(self):
+            self.cap.release()
+
+    table = tmp_path / "t.csv"
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(cli.cv2, "VideoCapture", Truncated)
+        assert cli.main(["track", str(src), "--method", "klt", "--csv", str(table)] + SMALL) == 1
+    err = capsys.readouterr().err
+    assert f"frame 3 could not be decoded, and the video's header gives {len(frames)} frames" in err, err
+    assert sorted({r[0] for r in _read_csv(table)}) == [0, 1, 2]
+    # the whole file, and a run stopped by --max-frames, are complete
+    assert cli.main(["track", str(src), "--method", "klt", "--csv", str(table)] + SMALL) == 0
+    assert cli.main(["track", str(src), "--method", "klt", "--max-frames", "2"] + SMALL) == 0
+
+
+def test_outputs_are_left_as_they_were_when_one_cannot_be_written(folder, tmp_path, capsys):
+    # (the --csv was emptied before OpenCV turned the --out down; one path for both wrote over one of them)
+    kept = tmp_path / "mine.csv"
+    kept.write_text("my data\n")
+    (tmp_path / "adir").mkdir()
+    for out, says in ((tmp_path / "notes.txt", "OpenCV has no writer for '.txt'"), (tmp_path / "adir", "a folder"),
+                      (tmp_path / "noext", "OpenCV has no writer")):
+        assert cli.main(["track", str(folder), "--method", "klt", "--csv", str(kept), "--out", str(out)] + SMALL) == 2
+        err = capsys.readouterr().err
+        assert f"cannot write --out '{out}'" in err and says in err, err
+        assert kept.read_text() == "my data\n"
+    video = tmp_path / "mine.avi"
+    video.write_bytes(b"my video")
+    for csv_path, says in ((tmp_path / "adir", "that is a folder"), (tmp_path / "no" / "t.csv", "no folder")):
+        assert cli.main(["track", str(folder), "--method", "klt", "--csv", str(csv_path), "--out", str(video)]
+                        + SMALL) == 2
+        assert f"cannot write --csv '{csv_path}': {says}" in capsys.readouterr().err
+        assert video.read_bytes() == b"my video"
+    assert cli.main(["track", str(folder), "--method", "klt", "--csv", str(video), "--out", str(video)] + SMALL) == 2
+    assert "--out and --csv: expected two files" in capsys.readouterr().err
+    assert video.read_bytes() == b"my video"
+
+
 def test_camera_index_input(monkeypatch, frames, tmp_path):
     class FakeCamera:
         def __init__(self, index):

@@ -163,6 +163,8 @@ def test_bad_frames_and_parameters(short):
                           (dict(method="sift"), "method"), (dict(detector="orb"), "detector"),
                           (dict(quality_level=0), "quality_level"), (dict(lk_params=[1]), "lk_params"),
                           (dict(fb_threshold=-1), "fb_threshold"), (dict(history=-2), "history"),
+                          # (0 was taken, and every point then failed d < 0, even a perfect one)
+                          (dict(fb_threshold=0), "fb_threshold: expected a finite float > 0"),
                           (dict(lk_params=dict(flags=cv2.OPTFLOW_USE_INITIAL_FLOW)), "OPTFLOW_USE_INITIAL_FLOW"),
                           (dict(lk_params=dict(flags=cv2.OPTFLOW_LK_GET_MIN_EIGENVALS)), "the tracks' scores")]:
         with pytest.raises(InputError, match=match):
