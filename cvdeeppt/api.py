@@ -26,14 +26,15 @@ class InputError(TypeError, ValueError):
     """
 
 
-_trackers: OrderedDict[tuple, DeepTracker] = OrderedDict()
+_trackers: OrderedDict[tuple, tuple] = OrderedDict()  # key -> (tracker, the instance's weights' state)
 _trackers_lock = threading.Lock()
 _INSTANCE_TRACKERS = 4  # trackers kept for models passed as instances (a fresh one per call must not pile up)
 
 
 def get_tracker(model="deeppt", device=None) -> DeepTracker:
     """The shared :class:`~cvdeeppt.tracker.DeepTracker` for ``(model, device)`` (built once; for models
-    passed as instances, the last four are kept); a ``DeepTracker`` given as ``model`` is itself.
+    passed as instances, the last four are kept, each built again when the instance's weights have
+    changed since); a ``DeepTracker`` given as ``model`` is itself.
 
     Raises
     ------
@@ -44,17 +45,33 @@ def get_tracker(model="deeppt", device=None) -> DeepTracker:
     if isinstance(model, DeepTracker):
         return model
     key = (model if isinstance(model, str) else id(model), str(device))
+    state = None if isinstance(model, str) else _weights_state(model)
     with _trackers_lock:
-        tracker = _trackers.get(key)
-        if tracker is None:
-            tracker = DeepTracker(model, device)
-            _trackers[key] = tracker
+        kept = _trackers.get(key)
+        if kept is None or kept[1] != state:  # new, or an instance whose weights changed since (a training
+            # step, load_state_dict): the tracker holds a copy of the weights it was built with
+            kept = _trackers[key] = (DeepTracker(model, device), state)
             instances = [k for k in _trackers if not isinstance(k[0], str)]
             for old in instances[:-_INSTANCE_TRACKERS]:
                 del _trackers[old]
-        else:
-            _trackers.move_to_end(key)
-    return tracker
+        _trackers.move_to_end(key)
+    return kept[0]
+
+
+def _weights_state(model) -> tuple:
+    """What changes when a module's weights change: each tensor's identity, storage, dtype, device and
+    in-place version (or, for tensors made in inference mode, which keep no version, their values)."""
+    import torch
+
+    out = []
+    for t in list(model.parameters()) + list(model.buffers()):
+        try:
+            version = t._version
+        except RuntimeError:  # an inference tensor
+            with torch.inference_mode():
+                version = hash(t.detach().to("cpu", torch.float64).numpy().tobytes())
+        out.append((id(t), t.data_ptr(), version, t.dtype, str(t.device), tuple(t.shape)))
+    return tuple(out)
 
 
 def _check_model_device(model, device, trackers: bool = True) -> None:
@@ -289,7 +306,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         frame t resized; where that match is turned down, the point has status 0 whatever its score.
     err : ndarray
         ``(N, 1)`` float32: ``1 - score`` in [0, 1] (0 for points that were not tracked at all).
-    Empty ``prevPts`` returns ``(None, None, None)``, as cv2.
+    Empty ``prevPts`` returns ``(None, None, None)``, as cv2. Where any argument is a ``cv2.UMat``, the
+    results are ``cv2.UMat`` too, as cv2's (a UMat buffer is read, not written).
 
     Raises
     ------
@@ -297,6 +315,12 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         For a bad argument (a ``TypeError`` and ``ValueError``), naming it, saying what was expected
         and what came. The images and parameters are checked even when ``prevPts`` is empty.
     """
+    if any(isinstance(a, cv2.UMat) for a in (prevImg, nextImg, prevPts, nextPts, status, err)):
+        # as cv2: UMat arguments give UMat results (the network runs on the arrays they hold; a UMat
+        # buffer is not written, its result comes back as a new UMat)
+        out = calcOpticalFlowDeep(*(_from_umat(a) for a in (prevImg, nextImg, prevPts, nextPts, status, err)),
+                                  winSize, maxLevel, criteria, flags, minEigThreshold, model=model, device=device)
+        return tuple(None if o is None else cv2.UMat(o) for o in out)
     prev_img, next_img = _image("prevImg", prevImg), _image("nextImg", nextImg)
     if _cv_type(prev_img) != _cv_type(next_img):
         raise InputError(f"nextImg: expected the shape of prevImg {prev_img.shape} (same size and type), "
@@ -352,6 +376,11 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
             _into(err, out_err, vector_shapes))
 
 
+def _from_umat(a):
+    """A ``cv2.UMat`` argument as the array it holds (anything else as it is)."""
+    return a.get() if isinstance(a, cv2.UMat) else a
+
+
 def _into(buffer, value: np.ndarray, shapes) -> np.ndarray:
     """Write ``value`` into a caller's output buffer where cv2 would (a writable array of one of ``shapes``
     and ``value``'s dtype) and return the buffer; else return ``value``."""
@@ -396,13 +425,19 @@ def goodFeaturesToTrackDeep(image, maxCorners, qualityLevel, minDistance, corner
     Returns
     -------
     corners : ndarray or None
-        ``(N, 1, 2)`` float32 (x, y), strongest first; ``None`` when nothing is found.
+        ``(N, 1, 2)`` float32 (x, y), strongest first; ``None`` when nothing is found. For a
+        ``cv2.UMat`` image or mask, a ``cv2.UMat`` (an empty one when nothing is found), as cv2.
 
     Raises
     ------
     InputError
         For a bad argument, naming it, saying what was expected and what came.
     """
+    if isinstance(image, cv2.UMat) or isinstance(mask, cv2.UMat):  # as cv2: a UMat result (empty for none)
+        found = goodFeaturesToTrackDeep(_from_umat(image), maxCorners, qualityLevel, minDistance, _from_umat(corners),
+                                        _from_umat(mask), blockSize, useHarrisDetector, k, gradientSize=gradientSize,
+                                        model=model, device=device)
+        return cv2.UMat() if found is None else cv2.UMat(found)
     gray = _gray("image", image)
     max_corners = _int("maxCorners", maxCorners, -_INT_MAX - 1, _INT_MAX)
     quality = _real("qualityLevel", qualityLevel)

@@ -6,6 +6,8 @@ of the pyramid is ``cv2.pyrDown`` applied ``L`` times, so a level-0 position ``p
 """
 from __future__ import annotations
 
+import copy
+import functools
 import hashlib
 import threading
 from collections import OrderedDict
@@ -152,6 +154,20 @@ class TrackResult:
     found: np.ndarray   # (N,) bool
     score: np.ndarray   # (N,) float32 tracking score in [0, 1]
     min_eig: np.ndarray  # (N,) float32 cv2's minimum-eigenvalue measure of each point's patch
+
+
+def _inference(method):
+    """``torch.inference_mode``, with the caller's autocast turned off: the tracker's dtypes are those of
+    its ``precision`` (under an enclosing ``torch.autocast`` its index writes failed on mixed dtypes, and
+    float16 moved points by up to 0.6 px)."""
+    @functools.wraps(method)
+    def run(*args, **kwargs):
+        with torch.inference_mode(), torch.autocast("cpu", enabled=False):
+            if torch.cuda.is_available():
+                with torch.autocast("cuda", enabled=False):
+                    return method(*args, **kwargs)
+            return method(*args, **kwargs)
+    return run
 
 
 def _resolve_device(device) -> torch.device:
@@ -557,7 +573,9 @@ class DeepTracker:
     model : str or DeepPT
         Name of packaged weights (``"deeppt"``, or the lighter ``"deeppt_fast"``) or a model instance
         (one holding exactly a packaged model's weights tracks as that name: its :data:`MODEL_DEFAULTS`
-        and learned DIS selectors; others take :data:`DEFAULTS` and the DIS rules).
+        and learned DIS selectors; others take :data:`DEFAULTS` and the DIS rules). An instance is
+        copied, as float32 on ``device``: the tracker tracks with its weights as they are now, and the
+        caller's module is left as it was (mode, device, dtype).
     device : None, "cpu", "cuda", "auto" or torch.device
         ``None`` is the CPU; ``"auto"`` takes CUDA when available.
     selectors : None, path, DisSelector, or a (first, fine) pair of them
@@ -581,7 +599,10 @@ class DeepTracker:
         self.options = {**DEFAULTS, **own, **options}
         self.options["scales"] = tuple(float(f) for f in self.options["scales"])  # the caller's list stays theirs
         self.device = _resolve_device(device)
-        net = load_pretrained(model) if isinstance(model, str) else model
+        # a model instance is copied: the caller's module keeps its mode, device, dtype and weights' future
+        # (the tracker holds these weights as they are now; the functions' model= builds a new tracker when
+        # the instance's weights change), and a float64 or bf16 one tracks as float32
+        net = load_pretrained(model) if isinstance(model, str) else copy.deepcopy(model).float()
         # the learned deep-vs-DIS choice (dis_select): the caller's, else the packaged model's (None for other
         # weights); and the choice of DIS at finest scale 0 (dis_fine)
         self.selector: DisSelector | None = None
@@ -594,11 +615,26 @@ class DeepTracker:
         self.net: DeepPT = net.to(self.device)
         # the tower's and the matching's dtype, and the kept feature maps' (half the memory in "mixed")
         self.dtype, self.store_dtype = _resolve_precision(self.options["precision"], self.device)
-        self.tower = _Tower(net.tower, self.device, self.dtype)
+        with torch.random.fork_rng(devices=[]):  # (the fused layers' initialisation is overwritten: the caller's
+            self.tower = _Tower(net.tower, self.device, self.dtype)  # random generator is left as it was)
         self._cache: OrderedDict[str, _Pyramid] = OrderedDict()
         self._cache_lock = threading.Lock()
         self._scratch = threading.local()  # per-thread reusable buffers (see _window_buffer)
         self._own_selectors_given = selectors is not None
+
+    def __getstate__(self) -> dict:
+        """For pickle and copy.deepcopy (a spawned DataLoader worker, say): everything but the locks, the
+        threads' buffers and the cache of feature pyramids, which a copy starts without."""
+        state = dict(self.__dict__)
+        for name in ("_cache", "_cache_lock", "_scratch"):
+            state.pop(name)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._cache = OrderedDict()
+        self._cache_lock = threading.Lock()
+        self._scratch = threading.local()
 
     def __repr__(self) -> str:
         """The model, the device, the precision it resolved to and the options that differ from the
@@ -649,7 +685,7 @@ class DeepTracker:
             self._cache.clear()
             self._scratch = threading.local()
 
-    @torch.inference_mode()
+    @_inference
     def features(self, pyr: _Pyramid, level: int, boxes: np.ndarray | None = None) -> torch.Tensor:
         """Feature map ``(h, w, C)`` (channels last) of pyramid level ``level``, one vector per pixel.
 
@@ -746,7 +782,7 @@ class DeepTracker:
             out[r:r + rows] = self.tower(normalize(strip)[None, None])[0].permute(1, 2, 0)
         return out
 
-    @torch.inference_mode()
+    @_inference
     def _patch_features(self, img: np.ndarray, q: np.ndarray, *more) -> torch.Tensor:
         """The feature vectors ``(n, C)`` of integer pixels ``q`` (n, 2) of ``img``: the tower on each
         pixel's 19x19 patch of the reflect-padded image (what :meth:`_dense` gives there). ``more``:
@@ -776,7 +812,7 @@ class DeepTracker:
         return level
 
     # -- tracking --------------------------------------------------------------------------------
-    @torch.inference_mode()
+    @_inference
     def _match(self, prev_map, next_map, query, centre, border: bool, dense: bool):
         """Logits ``(n, 37 * 37)`` (the compute dtype) of integer query pixels against windows around
         integer centres. ``border``: some window reaches off the map; its positions there hold the
@@ -812,7 +848,7 @@ class DeepTracker:
             windows = self._window_buffer(len(q), c, self.dtype, "converted").copy_(windows)
         return torch.bmm(windows.view(len(q), WINDOW * WINDOW, c), vec[:, :, None])[:, :, 0]
 
-    @torch.inference_mode()
+    @_inference
     def _match_tiles(self, prev_map, next_map, query, centre, out) -> None:
         """:meth:`_match` by tiles, into ``out`` ``(n, 37 * 37)`` float32: the points whose integer centres
         share a ``match_tile`` tile are correlated with the map region their windows cover in one matrix
@@ -854,7 +890,7 @@ class DeepTracker:
             setattr(self._scratch, name, buf)
         return buf[:n * WINDOW * WINDOW * c].view(n * WINDOW, WINDOW * c)
 
-    @torch.inference_mode()
+    @_inference
     def _search(self, prev_map, next_map, q, centre):
         """Match integer query pixels ``q`` (n, 2) in windows around ``centre`` (n, 2), one level.
 
@@ -912,7 +948,7 @@ class DeepTracker:
         inside = ((ys >= 0) & (ys < lh))[:, :, None] & ((xs >= 0) & (xs < lw))[:, None, :]
         return raw.masked_fill_(~inside, float("-inf"))
 
-    @torch.inference_mode()
+    @_inference
     def track(self, prev_gray: np.ndarray, next_gray: np.ndarray, points: np.ndarray,
               guess: np.ndarray | None = None, max_level: int = 3, win_size=(21, 21),
               criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01),
@@ -1507,7 +1543,7 @@ class DeepTracker:
         levels = [lv for lv in range(top, 0, -self.options["level_step"]) if lv >= self.options["coarse_floor"]]
         return (levels or [top] * (top > 0)) + [0]
 
-    @torch.inference_mode()
+    @_inference
     def _deep_chunk(self, prev_pyr, next_pyr, p, initial, extras, top, keep_initial=True, scale=1.0, query=None):
         """Coarse-to-fine search of one chunk of points, and its tracking scores.
 
@@ -1652,7 +1688,7 @@ class DeepTracker:
         out[keep] = lk[keep]
         return out
 
-    @torch.inference_mode()
+    @_inference
     def _logit_at(self, prev_pyr, next_pyr, p, pos) -> np.ndarray:
         """The matcher's level-0 logit ``(n,)`` of each point's query pixel (the pixel nearest ``p``)
         at ``pos`` plus the pixel's offset from ``p``: its vector against the next frame's vectors,
@@ -1681,7 +1717,7 @@ class DeepTracker:
         return fmap[t[:, 1], t[:, 0]]
 
     # -- detection -------------------------------------------------------------------------------
-    @torch.inference_mode()
+    @_inference
     def trackability(self, gray: np.ndarray) -> np.ndarray:
         """Detector-head probability that each pixel is tracked within 1 px: ``(H, W)`` float32.
 

@@ -102,7 +102,13 @@ def load_pretrained(name: str = "deeppt", path=None, sha256: str | None = None) 
         if found != expected:
             wrong = sorted(set(found) ^ set(expected)) or sorted(k for k in found if found[k] != expected[k])
             raise ValueError(f"tensors do not match the config {config} (first differences: {wrong[:3]})")
-        model = DeepPT(**config)
+        bad = sorted(k for k, v in state.items() if torch.is_floating_point(v) and not torch.isfinite(v).all())
+        if bad:  # (it would load, and then give status 0 and err 0 everywhere)
+            raise ValueError(f"tensors hold NaN or infinite values ({', '.join(bad[:3])})")
+        # float32 on the CPU whatever the caller's torch defaults (set_default_dtype, a device context), and
+        # without drawing from the caller's random generator (the random initialisation is overwritten)
+        with torch.random.fork_rng(devices=[]), torch.device("cpu"):
+            model = DeepPT(**config).float()
         model.load_state_dict(state, strict=True)
     except Exception as exc:  # noqa: BLE001 - anything the file does wrong: unpickling refused, keys, shapes
         raise WeightsError(f"{what} is not a Deep-PT weights file: {exc}") from None

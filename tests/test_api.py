@@ -358,3 +358,24 @@ def test_a_deep_tracker_as_model_brings_its_options(pair):
         calcOpticalFlowDeep(prev, nxt, pts, model=tracker, device="cpu")
     with pytest.raises(InputError, match=r"model: expected one of .* or a DeepPT instance, got DeepTracker"):
         cvdeeppt.DeepTracker(tracker)
+
+
+def test_umat_arguments_give_umat_results_as_cv2(pair):
+    # (a UMat was an InputError: a T-API pipeline broke under install(replace=True))
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [100, 70]]).reshape(-1, 1, 2)
+    want = calcOpticalFlowDeep(prev, nxt, pts, None)
+    for args in ((cv2.UMat(prev), cv2.UMat(nxt), cv2.UMat(pts)), (cv2.UMat(prev), cv2.UMat(nxt), pts),
+                 (prev, nxt, cv2.UMat(pts))):
+        ref = cv2.calcOpticalFlowPyrLK(*args, None)
+        got = calcOpticalFlowDeep(*args, None)
+        assert [type(o) for o in got] == [type(r) for r in ref] == [cv2.UMat] * 3
+        for g, r, w in zip(got, ref, want):
+            assert g.get().shape == r.get().shape
+            np.testing.assert_array_equal(g.get(), w)
+    corners = goodFeaturesToTrackDeep(cv2.UMat(prev), 10, 0.01, 5, mask=cv2.UMat(np.full_like(prev, 255)))
+    assert isinstance(corners, cv2.UMat) and isinstance(cv2.goodFeaturesToTrack(cv2.UMat(prev), 10, 0.01, 5), cv2.UMat)
+    np.testing.assert_array_equal(corners.get(), goodFeaturesToTrackDeep(prev, 10, 0.01, 5))
+    blank = cv2.UMat(np.zeros_like(prev))  # nothing found: an empty UMat, as cv2's
+    assert cv2.goodFeaturesToTrack(blank, 10, 0.01, 5).get() is None
+    assert goodFeaturesToTrackDeep(blank, 10, 0.01, 5).get() is None
