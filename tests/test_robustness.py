@@ -225,6 +225,9 @@ FLOW_CASES = [
     Case("init-nan", "USE_INITIAL_FLOW, a NaN guess", {"flags": INIT, "nextPts": _with_nan(1, np.nan)},
          Returns("status 0, nextPts the guess", lost=(1,), as_given=False),
          Returns("status 0, nextPts = prevPts", lost=(1,))),
+    Case("init-far", "USE_INITIAL_FLOW, a guess at x = 1e9", {"flags": INIT, "nextPts": _with_nan(1, 1e9)},
+         Returns("status 0, nextPts the guess", lost=(1,), as_given=False),
+         Returns("status 0, nextPts = prevPts", lost=(1,))),
     # maxLevel, winSize, criteria, flags, minEigThreshold
     Case("level-negative", "maxLevel -1", {"maxLevel": -1}, Raises(),
          Raises(r"InputError: maxLevel: expected an int in [0, 2147483647]",
