@@ -26,7 +26,7 @@ class InputError(TypeError, ValueError):
     """
 
 
-_trackers: OrderedDict[tuple, tuple] = OrderedDict()  # key -> (tracker, the instance's weights' state)
+_trackers: OrderedDict[tuple, tuple] = OrderedDict()  # key -> (tracker, the instance's weights' digest)
 _trackers_lock = threading.Lock()
 _INSTANCE_TRACKERS = 4  # trackers kept for models passed as instances (a fresh one per call must not pile up)
 
@@ -58,20 +58,13 @@ def get_tracker(model="deeppt", device=None) -> DeepTracker:
     return kept[0]
 
 
-def _weights_state(model) -> tuple:
-    """What changes when a module's weights change: each tensor's identity, storage, dtype, device and
-    in-place version (or, for tensors made in inference mode, which keep no version, their values)."""
-    import torch
+def _weights_state(model) -> str:
+    """A digest of a module's weights' values (its state dict's names, dtypes, shapes and bytes): it
+    changes with any change of them, however made (an optimizer step, fused or not, a write through
+    ``.data``, ``load_state_dict``): a hash of their bytes, little beside a call."""
+    from .tracker import _fingerprint
 
-    out = []
-    for t in list(model.parameters()) + list(model.buffers()):
-        try:
-            version = t._version
-        except RuntimeError:  # an inference tensor
-            with torch.inference_mode():
-                version = hash(t.detach().to("cpu", torch.float64).numpy().tobytes())
-        out.append((id(t), t.data_ptr(), version, t.dtype, str(t.device), tuple(t.shape)))
-    return tuple(out)
+    return _fingerprint(model)
 
 
 def _check_model_device(model, device, trackers: bool = True) -> None:
@@ -318,7 +311,11 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     if any(isinstance(a, cv2.UMat) for a in (prevImg, nextImg, prevPts, nextPts, status, err)):
         # as cv2: UMat arguments give UMat results (the network runs on the arrays they hold; a UMat
         # buffer is not written, its result comes back as a new UMat)
-        out = calcOpticalFlowDeep(*(_from_umat(a) for a in (prevImg, nextImg, prevPts, nextPts, status, err)),
+        # (nor a numpy buffer: cv2 does not write one beside UMat images, and neither does this)
+        buffers = [_from_umat(a) if isinstance(a, cv2.UMat) else None for a in (nextPts, status, err)]
+        if _is_int(flags) and flags & cv2.OPTFLOW_USE_INITIAL_FLOW:  # the guesses, read whatever holds them
+            buffers[0] = nextPts.copy() if isinstance(nextPts, np.ndarray) else _from_umat(nextPts)
+        out = calcOpticalFlowDeep(_from_umat(prevImg), _from_umat(nextImg), _from_umat(prevPts), *buffers,
                                   winSize, maxLevel, criteria, flags, minEigThreshold, model=model, device=device)
         return tuple(None if o is None else cv2.UMat(o) for o in out)
     prev_img, next_img = _image("prevImg", prevImg), _image("nextImg", nextImg)
@@ -418,7 +415,7 @@ def goodFeaturesToTrackDeep(image, maxCorners, qualityLevel, minDistance, corner
     blockSize, useHarrisDetector, k, gradientSize : checked as cv2 checks them, then ignored
         The learned detector replaces the structure tensor (``gradientSize``, keyword only here, is the
         keyword of cv2's second overload). ``blockSize`` an int >= 1, ``useHarrisDetector`` a bool (or
-        an int, or None), ``k`` a float, ``gradientSize`` an int.
+        an int), ``k`` a float, ``gradientSize`` an int, each or None.
     model, device
         As for :func:`calcOpticalFlowDeep`.
 
@@ -433,7 +430,7 @@ def goodFeaturesToTrackDeep(image, maxCorners, qualityLevel, minDistance, corner
     InputError
         For a bad argument, naming it, saying what was expected and what came.
     """
-    if isinstance(image, cv2.UMat) or isinstance(mask, cv2.UMat):  # as cv2: a UMat result (empty for none)
+    if any(isinstance(a, cv2.UMat) for a in (image, mask, corners)):  # as cv2: a UMat result (empty for none)
         found = goodFeaturesToTrackDeep(_from_umat(image), maxCorners, qualityLevel, minDistance, _from_umat(corners),
                                         _from_umat(mask), blockSize, useHarrisDetector, k, gradientSize=gradientSize,
                                         model=model, device=device)
@@ -452,12 +449,15 @@ def goodFeaturesToTrackDeep(image, maxCorners, qualityLevel, minDistance, corner
     # blockSize="3" is an error, not a silent no-op
     if corners is not None and not isinstance(corners, np.ndarray):
         raise InputError(f"corners: expected None or a numpy array (an output buffer), got {_describe(corners)}")
-    _int("blockSize", blockSize, 1, _INT_MAX)
+    if blockSize is not None:  # (None, as cv2 takes it: the default)
+        _int("blockSize", blockSize, 1, _INT_MAX)
     if useHarrisDetector is not None and not (_is_int(useHarrisDetector)
                                               or isinstance(useHarrisDetector, (bool, np.bool_))):
         raise InputError(f"useHarrisDetector: expected a bool, got {_describe(useHarrisDetector)}")
-    _real("k", k)
-    _int("gradientSize", gradientSize, -_INT_MAX - 1, _INT_MAX)
+    if k is not None:
+        _real("k", k)
+    if gradientSize is not None:
+        _int("gradientSize", gradientSize, -_INT_MAX - 1, _INT_MAX)
     _check_model_device(model, device)
     prob = get_tracker(model, device).trackability(gray)
     return _select(prob, max_corners, quality, min_dist, mask)

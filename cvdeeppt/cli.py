@@ -5,8 +5,9 @@ index (``0``). The annotated video draws each live track's recent path (green, a
 the points lost in that frame (red); the CSV has one row per live track per frame:
 ``frame,track,x,y,score`` ((x, y) pixels, (0, 0) the centre of the top-left pixel).
 
-Exit status: 0 all input processed; 1 stopped early on an unreadable frame, or a video that ends
-before the frame count its header gives (the outputs written so far are complete and valid); 2
+Exit status: 0 all input processed (a video that ends before the frame count its header gives gets a
+warning: a truncated file, or a header that over-counts); 1 stopped early on an unreadable frame of a
+folder (the outputs written so far are complete and valid); 2
 unusable input or arguments (no frame written; existing outputs left as they were); 130 interrupted
 (Ctrl-C; the outputs written so far are complete and valid). With --scale, the CSV's coordinates are
 those of the resized frames.
@@ -95,9 +96,12 @@ class _Source:
             while True:
                 ok, img = self._cap.read()
                 if not ok or img is None:
-                    if self.count is not None and read < self.count:  # a truncated or damaged file, not its end
-                        raise InputEndedEarly(f"frame {read} could not be decoded, and the video's header gives "
-                                              f"{self.count} frames")
+                    if self.count is not None and read < self.count:
+                        # a truncated or damaged file, or a header that over-counts (OpenCV's frame count is
+                        # an estimate for some files): said, not an error
+                        print(f"cvdeeppt track: warning: the {self.kind} ended after {read} frames, and its "
+                              f"header gives {self.count} (a truncated or damaged file, or a header that "
+                              f"over-counts)", file=sys.stderr)
                     return
                 read += 1
                 yield img
@@ -179,7 +183,7 @@ def _fail(message: str, status: int) -> int:
 
 def track(args: argparse.Namespace) -> int:
     """Run the ``track`` command (see the module docstring for the exit statuses)."""
-    from .api import InputError
+    from .api import InputError, get_tracker
     from .pipeline import PointTracker
     from .weights import WEIGHTS, WeightsError
 
@@ -232,8 +236,13 @@ def track(args: argparse.Namespace) -> int:
                          f"{h * args.scale:.4g} px, which OpenCV cannot resize them to ({type(exc).__name__}: "
                          f"{str(exc).strip().splitlines()[-1][:200]})", 2)
         # every output is checked before any is opened (opening empties a file): an exit 2 leaves them as they were
-        if args.out and args.csv and os.path.realpath(args.out) == os.path.realpath(args.csv):
-            return _fail(f"--out and --csv: expected two files, got '{args.out}' for both", 2)
+        if args.out and args.csv and _same_file(args.out, args.csv):
+            return _fail(f"--out and --csv: expected two files, got '{args.out}' and '{args.csv}', the same file", 2)
+        if args.method == "deep":  # the weights now, not at the first frame: after the outputs were emptied
+            try:
+                get_tracker(args.model, args.device)
+            except WeightsError as exc:
+                return _fail(f"cannot load the Deep-PT weights: {exc}", 2)
         if args.out and not Path(args.out).parent.is_dir():
             return _fail(f"cannot write --out '{args.out}': no folder '{Path(args.out).parent}'", 2)
         if args.csv:
@@ -310,6 +319,17 @@ def track(args: argparse.Namespace) -> int:
             if path:
                 print(f"wrote {name} {path}")
     return status
+
+
+def _same_file(a: str, b: str) -> bool:
+    """``a`` and ``b`` name one file (by path, or, where both exist, as the file system sees it: hard links,
+    case-insensitive names)."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one does not exist yet
+        return False
 
 
 def _unwritable(path: Path) -> str | None:

@@ -78,10 +78,13 @@ class FeatureTower(nn.Module):
             conv = mods[i]
             if i + 1 < len(mods) and isinstance(mods[i + 1], nn.BatchNorm2d):
                 bn = mods[i + 1]
-                scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-                fused = nn.Conv2d(conv.in_channels, conv.out_channels, 3, bias=True)
-                fused.weight.data = conv.weight.data * scale[:, None, None, None]
-                fused.bias.data = bn.bias.data - bn.running_mean * scale
+                # made on the meta device, its tensors then given: no random initialisation (which would
+                # draw from the caller's generator) for values that are replaced anyway
+                fused = nn.Conv2d(conv.in_channels, conv.out_channels, 3, bias=True, device="meta")
+                with torch.no_grad():
+                    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                    fused.weight = nn.Parameter(conv.weight * scale[:, None, None, None])
+                    fused.bias = nn.Parameter(bn.bias - bn.running_mean * scale)
                 layers += [fused, nn.ReLU(inplace=True)]
                 i += 3
             else:

@@ -6,7 +6,7 @@ of the pyramid is ``cv2.pyrDown`` applied ``L`` times, so a level-0 position ``p
 """
 from __future__ import annotations
 
-import copy
+import contextlib
 import functools
 import hashlib
 import threading
@@ -156,18 +156,35 @@ class TrackResult:
     min_eig: np.ndarray  # (N,) float32 cv2's minimum-eigenvalue measure of each point's patch
 
 
+@contextlib.contextmanager
+def _no_autocast():
+    """The caller's ``torch.autocast`` (CPU or CUDA) turned off, where it is on: the tracker's dtypes are
+    those of its ``precision`` (under an enclosing autocast its index writes failed on mixed dtypes,
+    float16 moved points by up to 0.6 px, and the fused tower's self-check failed)."""
+    with contextlib.ExitStack() as stack:
+        for kind in ("cpu", "cuda"):
+            if torch.is_autocast_enabled(kind):
+                stack.enter_context(torch.autocast(kind, enabled=False))
+        yield
+
+
 def _inference(method):
-    """``torch.inference_mode``, with the caller's autocast turned off: the tracker's dtypes are those of
-    its ``precision`` (under an enclosing ``torch.autocast`` its index writes failed on mixed dtypes, and
-    float16 moved points by up to 0.6 px)."""
+    """``torch.inference_mode`` and :func:`_no_autocast` around a tracker method."""
     @functools.wraps(method)
     def run(*args, **kwargs):
-        with torch.inference_mode(), torch.autocast("cpu", enabled=False):
-            if torch.cuda.is_available():
-                with torch.autocast("cuda", enabled=False):
-                    return method(*args, **kwargs)
+        with torch.inference_mode(), _no_autocast():
             return method(*args, **kwargs)
     return run
+
+
+def _own_copy(model: DeepPT) -> DeepPT:
+    """A float32 CPU ``DeepPT`` of ``model``'s config holding a copy of its weights, and nothing else of
+    it (its hooks, attributes, gradients, device and mode stay the caller's)."""
+    from .weights import _assembled
+
+    state = {k: v.detach().to("cpu", torch.float32 if v.is_floating_point() else v.dtype, copy=True)
+             for k, v in model.state_dict().items()}
+    return _assembled(model.config, state)
 
 
 def _resolve_device(device) -> torch.device:
@@ -602,7 +619,7 @@ class DeepTracker:
         # a model instance is copied: the caller's module keeps its mode, device, dtype and weights' future
         # (the tracker holds these weights as they are now; the functions' model= builds a new tracker when
         # the instance's weights change), and a float64 or bf16 one tracks as float32
-        net = load_pretrained(model) if isinstance(model, str) else copy.deepcopy(model).float()
+        net = load_pretrained(model) if isinstance(model, str) else _own_copy(model)
         # the learned deep-vs-DIS choice (dis_select): the caller's, else the packaged model's (None for other
         # weights); and the choice of DIS at finest scale 0 (dis_fine)
         self.selector: DisSelector | None = None
@@ -615,18 +632,24 @@ class DeepTracker:
         self.net: DeepPT = net.to(self.device)
         # the tower's and the matching's dtype, and the kept feature maps' (half the memory in "mixed")
         self.dtype, self.store_dtype = _resolve_precision(self.options["precision"], self.device)
-        with torch.random.fork_rng(devices=[]):  # (the fused layers' initialisation is overwritten: the caller's
-            self.tower = _Tower(net.tower, self.device, self.dtype)  # random generator is left as it was)
+        self.tower = self._built_tower()
         self._cache: OrderedDict[str, _Pyramid] = OrderedDict()
         self._cache_lock = threading.Lock()
         self._scratch = threading.local()  # per-thread reusable buffers (see _window_buffer)
         self._own_selectors_given = selectors is not None
 
+    def _built_tower(self) -> _Tower:
+        """The inference form of the tower, built and self-checked with the caller's torch state kept out
+        (an enclosing autocast failed the fused kernels' check, a device context misplaced its test input)."""
+        with torch.device("cpu"), _no_autocast():
+            return _Tower(self.net.tower, self.device, self.dtype)
+
     def __getstate__(self) -> dict:
         """For pickle and copy.deepcopy (a spawned DataLoader worker, say): everything but the locks, the
-        threads' buffers and the cache of feature pyramids, which a copy starts without."""
+        threads' buffers, the cache of feature pyramids, which a copy starts without, and the tower's
+        inference form, which a copy builds (and checks) again where it is unpickled."""
         state = dict(self.__dict__)
-        for name in ("_cache", "_cache_lock", "_scratch"):
+        for name in ("_cache", "_cache_lock", "_scratch", "tower"):
             state.pop(name)
         return state
 
@@ -635,6 +658,7 @@ class DeepTracker:
         self._cache = OrderedDict()
         self._cache_lock = threading.Lock()
         self._scratch = threading.local()
+        self.tower = self._built_tower()
 
     def __repr__(self) -> str:
         """The model, the device, the precision it resolved to and the options that differ from the

@@ -39,6 +39,23 @@ def weights_path(name: str = "deeppt"):
     return resources.files("cvdeeppt") / "weights" / WEIGHTS[name][0]
 
 
+def _assembled(config: dict, state: dict) -> DeepPT:
+    """``DeepPT(**config)`` holding ``state``'s tensors (CPU tensors: the module takes them, as float32).
+
+    Made on the meta device and given its tensors: whatever the caller's torch defaults (a float64
+    default dtype, a device context), it is float32 on the CPU, and no random initialisation draws from
+    the caller's generator (which a copy of it and a restore would rewind for other threads).
+    """
+    with torch.device("meta"):
+        model = DeepPT(**config)
+    model.load_state_dict(state, strict=True, assign=True)
+    model = model.float()
+    left = [k for k, v in list(model.named_parameters()) + list(model.named_buffers()) if v.is_meta]
+    if left:  # (strict=True covers the state dict's own keys only)
+        raise ValueError(f"tensors missing from the state ({', '.join(left[:3])})")
+    return model
+
+
 def load_pretrained(name: str = "deeppt", path=None, sha256: str | None = None) -> DeepPT:
     """Load packaged weights (or ``path``), check the sha256, build the model strictly, in eval mode.
 
@@ -105,11 +122,7 @@ def load_pretrained(name: str = "deeppt", path=None, sha256: str | None = None) 
         bad = sorted(k for k, v in state.items() if torch.is_floating_point(v) and not torch.isfinite(v).all())
         if bad:  # (it would load, and then give status 0 and err 0 everywhere)
             raise ValueError(f"tensors hold NaN or infinite values ({', '.join(bad[:3])})")
-        # float32 on the CPU whatever the caller's torch defaults (set_default_dtype, a device context), and
-        # without drawing from the caller's random generator (the random initialisation is overwritten)
-        with torch.random.fork_rng(devices=[]), torch.device("cpu"):
-            model = DeepPT(**config).float()
-        model.load_state_dict(state, strict=True)
+        model = _assembled(config, state)
     except Exception as exc:  # noqa: BLE001 - anything the file does wrong: unpickling refused, keys, shapes
         raise WeightsError(f"{what} is not a Deep-PT weights file: {exc}") from None
     return model.eval()

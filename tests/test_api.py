@@ -185,7 +185,8 @@ def test_the_detectors_unused_arguments_are_checked_as_cv2_checks_them(pair, kwa
 def test_the_detectors_unused_arguments_take_what_cv2_takes(pair):
     img = pair[0]
     for kwargs in (dict(useHarrisDetector=2), dict(useHarrisDetector=None), dict(k=float("nan")), dict(k=-1.0),
-                   dict(corners=np.zeros((5, 1, 2), np.float32)), dict(blockSize=np.int64(7))):
+                   dict(corners=np.zeros((5, 1, 2), np.float32)), dict(blockSize=np.int64(7)), dict(blockSize=None),
+                   dict(k=None), dict(mask=None, blockSize=3, gradientSize=None)):
         assert cv2.goodFeaturesToTrack(img, 10, 0.01, 5, **kwargs) is not None
         assert goodFeaturesToTrackDeep(img, 10, 0.01, 5, **kwargs) is not None
 
@@ -376,6 +377,21 @@ def test_umat_arguments_give_umat_results_as_cv2(pair):
     corners = goodFeaturesToTrackDeep(cv2.UMat(prev), 10, 0.01, 5, mask=cv2.UMat(np.full_like(prev, 255)))
     assert isinstance(corners, cv2.UMat) and isinstance(cv2.goodFeaturesToTrack(cv2.UMat(prev), 10, 0.01, 5), cv2.UMat)
     np.testing.assert_array_equal(corners.get(), goodFeaturesToTrackDeep(prev, 10, 0.01, 5))
+    assert isinstance(goodFeaturesToTrackDeep(prev, 10, 0.01, 5, cv2.UMat(np.zeros((10, 1, 2), np.float32))),
+                      cv2.UMat)  # a UMat corners buffer alone makes it a UMat call, as for cv2
     blank = cv2.UMat(np.zeros_like(prev))  # nothing found: an empty UMat, as cv2's
     assert cv2.goodFeaturesToTrack(blank, 10, 0.01, 5).get() is None
     assert goodFeaturesToTrackDeep(blank, 10, 0.01, 5).get() is None
+
+
+def test_numpy_buffers_beside_umat_images_are_not_written_as_cv2(pair):
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [100, 70]]).reshape(-1, 1, 2)
+    guess = pts + np.float32([2.5, -1.5])
+    for flow in (cv2.calcOpticalFlowPyrLK, calcOpticalFlowDeep):
+        buf, st, g = np.zeros_like(pts), np.zeros((3, 1), np.uint8), guess.copy()
+        out = flow(cv2.UMat(prev), cv2.UMat(nxt), pts, buf, st, None)
+        assert isinstance(out[0], cv2.UMat) and not buf.any() and not st.any()
+        out = flow(cv2.UMat(prev), cv2.UMat(nxt), pts, g, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        np.testing.assert_array_equal(g, guess)  # read as the guesses, not written
+        np.testing.assert_allclose(out[0].get(), guess, atol=0.5)

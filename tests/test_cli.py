@@ -3,6 +3,7 @@ clear errors for unusable input, and valid partial output when the input ends ea
 from __future__ import annotations
 
 import csv
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import cv2
 import pytest
 
+from cvdeeppt import api as cli_api
 from cvdeeppt import cli
 from cvdeeppt.pipeline import PointTracker
 from tests.sequence import make_sequence
@@ -92,8 +94,9 @@ def test_video_file_input_with_klt(frames, tmp_path):
     assert len(_video_frames(out)) == 6
 
 
-def test_a_truncated_video_exits_1_with_the_frames_it_held(frames, tmp_path, capsys):
-    # (its unreadable frames were taken for the end of the file: exit 0, "all input processed")
+def test_a_video_shorter_than_its_header_says_gets_a_warning(frames, tmp_path, capsys):
+    # (its unreadable frames were taken for the end of the file without a word; an exit status would
+    # fail complete files whose header over-counts, which OpenCV's estimated frame counts do)
     src = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(src), cv2.VideoWriter_fourcc(*"MJPG"), 10, (128, 96))
     for f in frames:
@@ -125,13 +128,14 @@ def test_a_truncated_video_exits_1_with_the_frames_it_held(frames, tmp_path, cap
     table = tmp_path / "t.csv"
     with pytest.MonkeyPatch.context() as m:
         m.setattr(cli.cv2, "VideoCapture", Truncated)
-        assert cli.main(["track", str(src), "--method", "klt", "--csv", str(table)] + SMALL) == 1
+        assert cli.main(["track", str(src), "--method", "klt", "--csv", str(table)] + SMALL) == 0
     err = capsys.readouterr().err
-    assert f"frame 3 could not be decoded, and the video's header gives {len(frames)} frames" in err, err
+    assert f"warning: the video '{src}' ended after 3 frames, and its header gives {len(frames)}" in err, err
     assert sorted({r[0] for r in _read_csv(table)}) == [0, 1, 2]
-    # the whole file, and a run stopped by --max-frames, are complete
+    # the whole file, and a run stopped by --max-frames, say nothing of the kind
     assert cli.main(["track", str(src), "--method", "klt", "--csv", str(table)] + SMALL) == 0
     assert cli.main(["track", str(src), "--method", "klt", "--max-frames", "2"] + SMALL) == 0
+    assert "warning" not in capsys.readouterr().err
 
 
 def test_outputs_are_left_as_they_were_when_one_cannot_be_written(folder, tmp_path, capsys):
@@ -154,7 +158,27 @@ def test_outputs_are_left_as_they_were_when_one_cannot_be_written(folder, tmp_pa
         assert video.read_bytes() == b"my video"
     assert cli.main(["track", str(folder), "--method", "klt", "--csv", str(video), "--out", str(video)] + SMALL) == 2
     assert "--out and --csv: expected two files" in capsys.readouterr().err
+    link = tmp_path / "link.csv"
+    os.link(video, link)  # one file under two names
+    assert cli.main(["track", str(folder), "--method", "klt", "--csv", str(link), "--out", str(video)] + SMALL) == 2
+    assert "the same file" in capsys.readouterr().err
     assert video.read_bytes() == b"my video"
+
+
+def test_weights_that_cannot_load_leave_the_outputs_as_they_were(folder, tmp_path, capsys, monkeypatch):
+    # (the weights loaded at the first frame, after both outputs had been emptied)
+    from cvdeeppt import WeightsError
+
+    def refuse(*args, **kwargs):
+        raise WeightsError("altered")
+
+    monkeypatch.setattr(cli_api, "get_tracker", refuse)
+    kept, video = tmp_path / "mine.csv", tmp_path / "mine.avi"
+    kept.write_text("my data\n")
+    video.write_bytes(b"my video")
+    assert cli.main(["track", str(folder), "--csv", str(kept), "--out", str(video)] + SMALL) == 2
+    assert "cannot load the Deep-PT weights: altered" in capsys.readouterr().err
+    assert kept.read_text() == "my data\n" and video.read_bytes() == b"my video"
 
 
 def test_camera_index_input(monkeypatch, frames, tmp_path):

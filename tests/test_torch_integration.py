@@ -49,6 +49,62 @@ def test_an_instance_whose_weights_change_is_tracked_with_the_new_weights(pair):
     np.testing.assert_array_equal(again[0], before[0])
 
 
+@pytest.mark.parametrize("change", ["fused adam", "through .data", "numpy view"])
+def test_changes_that_leave_no_version_behind_are_seen_too(pair, change):
+    # (a first check of tensors' in-place versions missed these: the tracker kept the old weights)
+    a, b, p = pair
+    net = cvdeeppt.load_pretrained(MODEL)
+    before = calcOpticalFlowDeep(a, b, p, None, model=net)
+    if change == "fused adam":
+        net.train()
+        opt = torch.optim.Adam(net.parameters(), lr=0.5, fused=True)
+        for w in net.parameters():
+            w.grad = torch.ones_like(w)
+        opt.step()
+    elif change == "through .data":
+        for w in net.tower.parameters():
+            w.data.mul_(0.0)
+    else:
+        for w in net.tower.parameters():
+            w.detach().numpy()[...] = 0
+    after = calcOpticalFlowDeep(a, b, p, None, model=net)
+    fresh = cvdeeppt.DeepTracker(net).track(a, b, p)
+    np.testing.assert_array_equal(after[0].reshape(-1, 2), fresh.points)
+    assert not np.array_equal(after[0], before[0]) or not np.array_equal(after[1], before[1])
+
+
+def test_an_unchanged_instance_keeps_its_tracker_and_cache(pair):
+    a, b, p = pair
+    net = cvdeeppt.load_pretrained(MODEL)
+    calcOpticalFlowDeep(a, b, p, None, model=net)
+    tracker = cvdeeppt.api.get_tracker(net)
+    goodFeaturesToTrackDeep(a, 10, 0.01, 5, model=net)
+    calcOpticalFlowDeep(b, a, p, None, model=net)
+    assert cvdeeppt.api.get_tracker(net) is tracker and len(tracker._cache) == 2
+
+
+class _Locked:
+    """A forward hook's owner holding a lock: a deep copy of the module fails on it."""
+
+    def __init__(self):
+        import threading
+
+        self.lock = threading.Lock()
+
+    def hook(self, *args):
+        return None
+
+
+def test_a_module_with_hooks_or_graph_attributes_is_taken(pair, reference):
+    a, b, p = pair
+    net = cvdeeppt.load_pretrained(MODEL)
+    owner = _Locked()
+    net.register_forward_hook(owner.hook)
+    net.last = net.tower(torch.zeros(1, 1, 24, 24))  # a non-leaf tensor: no deep copy of it
+    out = calcOpticalFlowDeep(a, b, p, None, model=net)
+    np.testing.assert_array_equal(out[0], reference[0])  # the packaged weights: tracks as the name does
+
+
 def test_the_callers_module_keeps_its_mode_dtype_and_device(pair):
     a, b, p = pair
     net = cvdeeppt.load_pretrained(MODEL).train()
@@ -68,8 +124,10 @@ def test_an_enclosing_autocast_changes_nothing(pair, reference, dtype):
     tracker.clear_cache()
     with torch.autocast("cpu", dtype=dtype):  # (bf16: an index-put dtype RuntimeError; float16: points moved)
         out = calcOpticalFlowDeep(a, b, p, None, model=MODEL)
-        fresh = cvdeeppt.DeepTracker(MODEL, match_tile=0).track(a, b, p)
+        built = cvdeeppt.DeepTracker(MODEL, match_tile=0)  # (built under bf16 autocast, its fused tower failed
+        fresh = built.track(a, b, p)  # its self-check: the slow path for the life of the tracker)
         prob = tracker.trackability(a)
+    assert built.tower.fused == tracker.tower.fused
     for o, r in zip(out, reference):
         np.testing.assert_array_equal(o, r)
     np.testing.assert_array_equal(prob, detected)
@@ -94,7 +152,9 @@ def test_a_float64_default_dtype_or_a_device_context_does_not_leak_in(pair, refe
         np.testing.assert_array_equal(o, r)
     with torch.device("meta"):
         net = cvdeeppt.load_pretrained(MODEL)  # (a weightless meta model)
+        tracker = cvdeeppt.DeepTracker(MODEL)  # (torch's set_data RuntimeError from the tower's self-check)
     assert next(net.parameters()).device.type == "cpu"
+    np.testing.assert_array_equal(tracker.track(a, b, p).points, reference[0])
 
 
 def test_the_callers_random_generator_is_left_alone():
@@ -103,7 +163,21 @@ def test_the_callers_random_generator_is_left_alone():
     torch.manual_seed(0)
     cvdeeppt.load_pretrained(MODEL)
     cvdeeppt.DeepTracker(MODEL)
+    cvdeeppt.DeepTracker(cvdeeppt.load_pretrained(MODEL))
     assert torch.equal(torch.rand(3), want)  # (the random initialisations, then overwritten, drew from it)
+
+
+def test_no_random_initialisation_runs_at_all(monkeypatch):
+    # (drawn and then put back, as torch.random.fork_rng does, rewinds the numbers of threads drawing meanwhile)
+    def refuse(tensor, *args, **kwargs):  # (on the meta device there is nothing to draw)
+        assert tensor.is_meta, f"a random initialisation of a {tensor.device} tensor ran"
+        return tensor
+
+    for name in ("kaiming_uniform_", "uniform_", "normal_"):
+        monkeypatch.setattr(torch.nn.init, name, refuse)
+    cvdeeppt.load_pretrained(MODEL)
+    cvdeeppt.DeepTracker(MODEL)
+    cvdeeppt.DeepTracker(cvdeeppt.load_pretrained(MODEL))
 
 
 def test_a_tracker_pickles_and_copies(pair):
