@@ -18,8 +18,8 @@ klt
     ``cv2.calcOpticalFlowPyrLK`` with :data:`LK_PARAMS`.
 klt_fb
     ``klt`` plus the backward pass of OpenCV's ``samples/python/lk_track.py``:
-    ``d = abs(p0 - p0r).reshape(-1, 2).max(-1)``, ``status = st & (d < 1)``; positions are the
-    forward ones. This is the baseline the paper compared against.
+    ``d = abs(p0 - p0r).reshape(-1, 2).max(-1)``, ``status = d < 1`` (as lk_track: the forward status
+    is not asked); positions are the forward ones. This is the baseline the paper compared against.
 deep_fast
     ``deep`` with the lighter packaged model (``model="deeppt_fast"``: a 16-channel tower with
     32-d features, trained by the same program on the same data); ``--weights`` does not change it.
@@ -120,7 +120,7 @@ def track_klt_fb(prev: np.ndarray, next: np.ndarray, pts: np.ndarray) -> Result:
     p0r, st_r, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, **LK_PARAMS)
     d = abs(pts - p0r).reshape(-1, 2).max(-1)
     dt = time.perf_counter() - t0
-    status = st.reshape(-1).astype(bool) & (d < 1)
+    status = d < 1  # lk_track's `good = d < 1`: the forward status is not asked (a NaN d fails it)
     return p1.reshape(-1, 2), status, dt
 
 

@@ -234,7 +234,9 @@ def run_flow_pair(sample: FlowSample, methods: Dict[str, Method], n: int,
 def run_homography_pair(sample: HomographySample, methods: Dict[str, Method], n: int,
                         rng: np.random.Generator) -> PairRun:
     """Homography protocol on one pair: points on image 1, truth ``H p``, kept where that lies
-    inside image 2. Image 2 is cropped/zero-padded to image 1's size when they differ."""
+    inside image 2. Where the two differ in size, both are padded at the bottom and right to the
+    larger height and width by repeating their last row and column (coordinates unchanged; no points
+    or truths lie there, and a zero band would put a false edge into the pyramids' windows)."""
     g1, g2 = to_gray(sample.image1), to_gray(sample.image2)
     h2, w2 = g2.shape
     seen = cv2.warpPerspective(np.ones((h2, w2), np.uint8), sample.homography, g1.shape[::-1],
@@ -245,8 +247,9 @@ def run_homography_pair(sample: HomographySample, methods: Dict[str, Method], n:
         ok = np.isfinite(gt).all(-1) & (gt[:, 0] >= 0) & (gt[:, 0] <= w2 - 1) & (gt[:, 1] >= 0) & (gt[:, 1] <= h2 - 1)
     idx = _choose(n, int(ok.sum()), rng)
     p0, gt = cand[ok][idx], gt[ok][idx]
-    if g2.shape != g1.shape:
-        g2 = pad_to(g2, g1.shape)
+    if g2.shape != g1.shape:  # (image 2 cut to image 1's size dropped the truth of points beyond it)
+        hh, ww = max(g1.shape[0], h2), max(g1.shape[1], w2)
+        g1, g2 = (cv2.copyMakeBorder(g, 0, hh - g.shape[0], 0, ww - g.shape[1], cv2.BORDER_REPLICATE) for g in (g1, g2))
     return _run_methods(PairRun(p0, gt), g1, g2, methods)
 
 

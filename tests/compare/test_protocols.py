@@ -47,3 +47,51 @@ def test_flow_gt_at_interpolates_smooth_flow_and_never_blends_a_boundary():
     valid[10, 10] = False
     uv, ok = flow_gt_at(flow, valid, np.array([[10.0, 10.0], [10.4, 10.4]]))
     assert not ok.any() and (uv == 0).all()
+
+
+def test_a_homography_pair_of_different_sizes_keeps_image_2_beyond_image_1():
+    # (image 2 was cut to image 1's size: points whose truth lay beyond it were kept, on zeros)
+    from compare.datasets.base import HomographySample
+    from compare.protocols import run_homography_pair
+    from tests.compare.helpers import textured
+
+    big = textured(3, 120, 200)
+    image1 = big[:, :160].copy()  # image 2 is 40 px wider and shows image 1 shifted 20 px to the right
+    image2 = np.zeros_like(big)
+    image2[:, 20:] = big[:, :180]
+    seen = {}
+
+    def look(g1, g2, pts):  # a method that reads what the trackers get: image 2 at the truth, image 1 at p0
+        seen["g1"], seen["g2"] = g1, g2
+        return pts.reshape(-1, 2), np.ones(len(pts), bool), 0.0
+
+    h = np.array([[1.0, 0, 20], [0, 1, 0], [0, 0, 1]])
+    run = run_homography_pair(HomographySample(image1, image2, h), {"look": look}, 400, np.random.default_rng(0))
+    beyond = run.gt[:, 0] > 159.5
+    assert beyond.sum() >= 10
+    g1, g2 = seen["g1"].astype(int), seen["g2"].astype(int)
+    assert g1.shape == g2.shape == (120, 200)
+    x0, y0 = np.rint(run.p0[beyond]).astype(int).T
+    x1, y1 = np.rint(run.gt[beyond]).astype(int).T
+    np.testing.assert_array_equal(g2[y1, x1], g1[y0, x0])
+    np.testing.assert_array_equal(g1[:, :160], image1[:, :, 0])  # image 1 itself is unchanged where it is
+
+
+def test_klt_fb_keeps_what_lk_track_keeps(monkeypatch):
+    # lk_track keeps `d < 1` alone; the forward status was asked for too (3 in 1000 on a FlyingChairs pair)
+    from compare import methods
+
+    pts = np.float32([[10, 10], [20, 20], [30, 30]]).reshape(-1, 1, 2)
+    calls = []
+
+    def fake(prev, next, p, nxt, **kw):
+        calls.append(1)
+        moved = p + np.float32([0.5, 0]) if len(calls) == 1 else p - np.float32([0.5, 0])
+        if len(calls) == 2:
+            moved[2] += 3  # the third does not come back
+        return moved, np.uint8([[0], [1], [1]]), np.zeros((3, 1), np.float32)  # the first: forward status 0
+
+    monkeypatch.setattr(methods.cv2, "calcOpticalFlowPyrLK", fake)
+    img = np.zeros((40, 40), np.uint8)
+    _, status, _ = methods.track_klt_fb(img, img, pts)
+    assert status.tolist() == [True, True, False]
