@@ -55,7 +55,7 @@ setup(
     packages=find_packages(include=["cvdeeppt", "cvdeeppt.*", "compare", "compare.*"]),
     package_data={"cvdeeppt": ["weights/*.pt", "weights/*.json", "weights/MODEL_CARD*.md"]},
     include_package_data=True,
-    install_requires=["numpy>=1.22", "torch>=2.0,<3", "kornia>=0.7", "tqdm>=4.60"] + _opencv_requirement(),
+    install_requires=["numpy>=1.22", "torch>=2.1,<3", "kornia>=0.7", "tqdm>=4.60"] + _opencv_requirement(),
     extras_require={
         "train": ["scikit-image>=0.20", "tqdm>=4.60"],
         "compare": ["tqdm>=4.60", "matplotlib>=3.5"],

@@ -86,6 +86,8 @@ def _check_model_device(model, device, trackers: bool = True) -> None:
         return
     elif not isinstance(model, DeepPT):
         raise InputError(f"model: expected one of {sorted(WEIGHTS)} or {kinds}, got {_describe(model)}")
+    elif any(t.is_meta for t in model.parameters()):
+        raise InputError("model: expected a DeepPT holding its weights, got one on the meta device (no values)")
     if device is None or (isinstance(device, str) and device == "auto"):
         return
     if not isinstance(device, (str, torch.device)):
@@ -312,7 +314,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         # as cv2: UMat arguments give UMat results (the network runs on the arrays they hold; a UMat
         # buffer is not written, its result comes back as a new UMat)
         # (nor a numpy buffer: cv2 does not write one beside UMat images, and neither does this)
-        buffers = [_from_umat(a) if isinstance(a, cv2.UMat) else None for a in (nextPts, status, err)]
+        buffers = [_from_umat(a) if isinstance(a, cv2.UMat) else None if isinstance(a, np.ndarray) else a
+                   for a in (nextPts, status, err)]  # (anything else is checked, and refused, as without UMat)
         if _is_int(flags) and flags & cv2.OPTFLOW_USE_INITIAL_FLOW:  # the guesses, read whatever holds them
             buffers[0] = nextPts.copy() if isinstance(nextPts, np.ndarray) else _from_umat(nextPts)
         out = calcOpticalFlowDeep(_from_umat(prevImg), _from_umat(nextImg), _from_umat(prevPts), *buffers,

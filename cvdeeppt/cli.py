@@ -6,8 +6,8 @@ the points lost in that frame (red); the CSV has one row per live track per fram
 ``frame,track,x,y,score`` ((x, y) pixels, (0, 0) the centre of the top-left pixel).
 
 Exit status: 0 all input processed (a video that ends before the frame count its header gives gets a
-warning: a truncated file, or a header that over-counts); 1 stopped early on an unreadable frame of a
-folder (the outputs written so far are complete and valid); 2
+warning: a truncated file, or a header that over-counts); 1 stopped early on an unreadable image of a
+folder, or a frame of another size than the first (the outputs written so far are complete and valid); 2
 unusable input or arguments (no frame written; existing outputs left as they were); 130 interrupted
 (Ctrl-C; the outputs written so far are complete and valid). With --scale, the CSV's coordinates are
 those of the resized frames.

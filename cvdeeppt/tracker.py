@@ -163,9 +163,18 @@ def _no_autocast():
     float16 moved points by up to 0.6 px, and the fused tower's self-check failed)."""
     with contextlib.ExitStack() as stack:
         for kind in ("cpu", "cuda"):
-            if torch.is_autocast_enabled(kind):
+            if _autocast_on(kind):
                 stack.enter_context(torch.autocast(kind, enabled=False))
         yield
+
+
+def _autocast_on(kind: str) -> bool:
+    """``torch.is_autocast_enabled(kind)``, which takes a device type from torch 2.4 on; before, the CPU's
+    and CUDA's own queries."""
+    try:
+        return torch.is_autocast_enabled(kind)
+    except TypeError:
+        return torch.is_autocast_cpu_enabled() if kind == "cpu" else torch.is_autocast_enabled()
 
 
 def _inference(method):
@@ -179,11 +188,28 @@ def _inference(method):
 
 def _own_copy(model: DeepPT) -> DeepPT:
     """A float32 CPU ``DeepPT`` of ``model``'s config holding a copy of its weights, and nothing else of
-    it (its hooks, attributes, gradients, device and mode stay the caller's)."""
+    it (its hooks, attributes, gradients, device and mode stay the caller's).
+
+    Each of the network's tensors is read from the module by its name, so a layer under a
+    parametrization (``weight_norm``) or pruning gives the weight it computes, and extra buffers of the
+    caller's are left out. Raises :class:`~cvdeeppt.InputError` where a tensor is missing or misshapen.
+    """
+    from .api import InputError
     from .weights import _assembled
 
-    state = {k: v.detach().to("cpu", torch.float32 if v.is_floating_point() else v.dtype, copy=True)
-             for k, v in model.state_dict().items()}
+    with torch.device("meta"):
+        want = DeepPT(**model.config).state_dict()
+    state = {}
+    for key, meta in want.items():
+        try:
+            value = functools.reduce(getattr, key.split("."), model)
+        except AttributeError:
+            value = None
+        if not isinstance(value, torch.Tensor) or value.shape != meta.shape or value.is_meta:
+            raise InputError(f"model: expected a DeepPT holding its {key} ({tuple(meta.shape)}, with values), got "
+                             + ("none" if not isinstance(value, torch.Tensor) else
+                                f"a {value.device.type} tensor of shape {tuple(value.shape)}"))
+        state[key] = value.detach().to("cpu", copy=True)
     return _assembled(model.config, state)
 
 

@@ -48,8 +48,10 @@ def _assembled(config: dict, state: dict) -> DeepPT:
     """
     with torch.device("meta"):
         model = DeepPT(**config)
+    want = model.state_dict()  # each tensor as the module keeps it: float32, or its own integer type
+    state = {k: v.to(torch.float32 if want[k].is_floating_point() else want[k].dtype) if k in want else v
+             for k, v in state.items()}
     model.load_state_dict(state, strict=True, assign=True)
-    model = model.float()
     left = [k for k, v in list(model.named_parameters()) + list(model.named_buffers()) if v.is_meta]
     if left:  # (strict=True covers the state dict's own keys only)
         raise ValueError(f"tensors missing from the state ({', '.join(left[:3])})")

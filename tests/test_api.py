@@ -384,6 +384,14 @@ def test_umat_arguments_give_umat_results_as_cv2(pair):
     assert goodFeaturesToTrackDeep(blank, 10, 0.01, 5).get() is None
 
 
+def test_bad_buffers_beside_umat_images_are_refused(pair):
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50]])
+    for name, kwargs in (("nextPts", dict(nextPts="x")), ("status", dict(status=[1, 2])), ("err", dict(err=5))):
+        with pytest.raises(InputError, match=f"{name}: expected None or a numpy array"):
+            calcOpticalFlowDeep(cv2.UMat(prev), cv2.UMat(nxt), pts, **kwargs)
+
+
 def test_numpy_buffers_beside_umat_images_are_not_written_as_cv2(pair):
     prev, nxt = pair
     pts = np.float32([[60, 60], [80, 50], [100, 70]]).reshape(-1, 1, 2)

@@ -199,3 +199,30 @@ def test_weights_with_nan_are_refused(tmp_path):
     torch.save(blob, path)
     with pytest.raises(WeightsError, match="NaN or infinite"):
         cvdeeppt.load_pretrained(path=path)
+
+
+def test_a_parametrized_or_extended_module_is_read_by_its_weights(pair, reference):
+    # (its state dict's keys differ: loading it into a fresh DeepPT was torch's own RuntimeError)
+    a, b, p = pair
+    net = cvdeeppt.load_pretrained(MODEL)
+    net.register_buffer("extra", torch.zeros(3))
+    out = calcOpticalFlowDeep(a, b, p, None, model=net)
+    assert out[1].all()
+    normed = cvdeeppt.load_pretrained(MODEL)
+    torch.nn.utils.parametrizations.weight_norm(normed.tower.net[0])  # the same weight, reparametrized (its
+    out = calcOpticalFlowDeep(a, b, p, None, model=normed)  # rounding makes it other weights: DEFAULTS, DIS rules)
+    assert out[1].all()
+    np.testing.assert_allclose(out[0], reference[0], atol=0.5)
+    zeroed = cvdeeppt.load_pretrained(MODEL)
+    torch.nn.utils.parametrizations.weight_norm(zeroed.tower.net[0])
+    with torch.no_grad():
+        zeroed.tower.net[0].parametrizations.weight.original1.zero_()  # the weight it computes is zero
+    assert not calcOpticalFlowDeep(a, b, p, None, model=zeroed)[1].any()
+
+
+def test_a_model_without_values_is_refused(pair):
+    a, b, p = pair
+    with torch.device("meta"):
+        empty = cvdeeppt.DeepPT(**cvdeeppt.load_pretrained(MODEL).config)
+    with pytest.raises(cvdeeppt.InputError, match="model: expected a DeepPT holding its weights, got one on the meta"):
+        calcOpticalFlowDeep(a, b, p, None, model=empty)
