@@ -38,7 +38,7 @@ def main(argv=None) -> None:
     d = TrainConfig()
     p = argparse.ArgumentParser(prog="python -m cvdeeppt.train", description=__doc__)
     p.add_argument("--out", default=d.out, help="run folder: checkpoint.pt, train.log, deeppt.pt")
-    p.add_argument("--seed", type=int, default=d.seed, help=f"seeds the weights and the data, 0 to 2**32 - 1 "
+    p.add_argument("--seed", type=int, default=d.seed, help=f"seeds the weights and the data, 0 to 2**64 - 1 "
                                                                f"(default {d.seed})")
     p.add_argument("--channels", type=int, default=d.channels,
                    help=f"width of the tower's hidden layers (default {d.channels}; deeppt_fast: 16)")
