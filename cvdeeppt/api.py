@@ -260,7 +260,9 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     flags : int
         ``cv2.OPTFLOW_USE_INITIAL_FLOW`` seeds the search from ``nextPts``;
         ``cv2.OPTFLOW_LK_GET_MIN_EIGENVALS`` makes ``err`` KLT's minimum-eigenvalue measure of each
-        point's ``winSize`` neighbourhood (as cv2 returns it) instead of ``1 - score``.
+        point's ``winSize`` neighbourhood (as cv2 returns it) instead of ``1 - score``: also for points
+        just outside the image, whose window cv2 still measures (derivatives 0 beyond the border), and
+        0 where cv2 gives 0 (a point that is not finite, or whose window misses the image padded by it).
     minEigThreshold : float
         Finite. As cv2: a point whose ``winSize`` patch has a minimum-eigenvalue measure below it gets
         status 0. Also passed to the Lucas-Kanade refinement.
@@ -300,7 +302,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         trusted neighbours: ``weak_check``), else 0. A point scoring under 0.75 is searched again with
         frame t resized; where that match is turned down, the point has status 0 whatever its score.
     err : ndarray
-        ``(N, 1)`` float32: ``1 - score`` in [0, 1] (0 for points that were not tracked at all).
+        ``(N, 1)`` float32: ``1 - score`` in [0, 1] (0 for points that were not tracked at all); with
+        ``OPTFLOW_LK_GET_MIN_EIGENVALS``, cv2's minimum-eigenvalue measure (see ``flags``).
     Empty ``prevPts`` returns ``(None, None, None)``, as cv2. Where any argument is a ``cv2.UMat``, the
     results are ``cv2.UMat`` too, as cv2's (a UMat buffer is read, not written).
 

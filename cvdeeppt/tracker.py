@@ -153,7 +153,8 @@ class TrackResult:
     points: np.ndarray  # (N, 2) float32 (x, y) in frame t+1
     found: np.ndarray   # (N,) bool
     score: np.ndarray   # (N,) float32 tracking score in [0, 1]
-    min_eig: np.ndarray  # (N,) float32 cv2's minimum-eigenvalue measure of each point's patch
+    min_eig: np.ndarray  # (N,) float32 cv2's minimum-eigenvalue measure of each point's patch (points just
+    # outside the image too, where cv2 measures them; 0 where it does not: non-finite, window off the padded image)
 
 
 @contextlib.contextmanager
@@ -1083,8 +1084,15 @@ class DeepTracker:
         if guess is not None:
             ok &= np.isfinite(guess).all(1) & (np.abs(guess) < 1e7).all(1)
         idx = np.flatnonzero(ok)
+        # cv2's texture measure is returned for every point whose window overlaps the image as cv2 pads it,
+        # the points just outside included (frame t alone, whatever the guesses; 0 for the others, as cv2)
+        min_eig = np.zeros(n, np.float32)
+        near = np.flatnonzero(self._in_cv2_window(points, (h, w), win_size))
+        if len(near):
+            img = prev_gray if prev_image is None else prev_image  # (cv2 wants it of frame t's type)
+            min_eig[near] = self._min_eig(img, img, pts[near], win_size, min_eig_threshold)
         if len(idx) == 0:
-            return TrackResult(out, found, score, np.zeros(n, np.float32))
+            return TrackResult(out, found, score, min_eig)
         # the cached pyramids' own copies: every later lookup finds them without hashing the images again
         prev_gray, next_gray = self.pyramid(prev_gray).levels[0], self.pyramid(next_gray).levels[0]
         p = pts[idx]
@@ -1094,12 +1102,7 @@ class DeepTracker:
         # (with keep_initial on, measured: it keeps the same points, as often right, as with one)
         est, sc, on_border = self._deep_any(prev_gray, next_gray, p, initial, top, win_size, criteria,
                                             keep_initial=fb)
-        min_eig = np.zeros(n, np.float32)
-        if prev_image is None:
-            eig = self._min_eig(prev_gray, next_gray, p, win_size, min_eig_threshold)
-        else:  # (the measure does not look at frame t+1: cv2 wants it of frame t's type)
-            eig = self._min_eig(prev_image, prev_image, p, win_size, min_eig_threshold)
-        min_eig[idx] = eig
+        eig = min_eig[idx]  # (every point tracked is inside the image, so among those measured)
         if self.options["neighbours"] > 0:
             trusted = self._reliable(sc, on_border, eig, min_eig_threshold)
             est, sc, on_border = self._neighbour_search(prev_gray, next_gray, p, est, sc, on_border, trusted,
@@ -1678,6 +1681,17 @@ class DeepTracker:
         bad = (st.ravel() == 0) | ~np.isfinite(flow).all(1)
         flow[bad] = initial[bad]
         return flow
+
+    @staticmethod
+    def _in_cv2_window(points, shape, win_size) -> np.ndarray:
+        """Where cv2 measures a point's texture: its window's top-left pixel ``floor(p - (win - 1) / 2)``
+        (float32, as cv2 computes it) in ``[-win, size)`` on both axes, so that the window overlaps the
+        image padded by ``win`` (lkpyramid.cpp's range check; outside it cv2 returns 0)."""
+        p = np.asarray(points, np.float64)
+        with np.errstate(invalid="ignore", over="ignore"):
+            p = np.where(np.isfinite(p) & (np.abs(p) < 1e7), p, np.inf).astype(np.float32)
+            corner = np.floor(p - np.float32([(win_size[0] - 1) * 0.5, (win_size[1] - 1) * 0.5]))
+        return ((corner >= -np.float32(win_size)) & (corner < np.float32([shape[1], shape[0]]))).all(1)
 
     @staticmethod
     def _min_eig(prev_gray, next_gray, p, win_size, min_eig_threshold) -> np.ndarray:

@@ -10,6 +10,7 @@ from cvdeeppt import InputError, calcOpticalFlowDeep, goodFeaturesToTrackDeep
 from tests.conftest import textured_image
 
 LK = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03))
+INIT, EIG = cv2.OPTFLOW_USE_INITIAL_FLOW, cv2.OPTFLOW_LK_GET_MIN_EIGENVALS
 
 
 @pytest.fixture(scope="module")
@@ -198,6 +199,22 @@ def test_min_eigenvalue_flag_returns_klt_measure(pair):
     _, _, ref = cv2.calcOpticalFlowPyrLK(prev, nxt, pts, None, flags=cv2.OPTFLOW_LK_GET_MIN_EIGENVALS)
     assert err.shape == (2, 1) and (err > 0).all()
     np.testing.assert_allclose(err, ref, rtol=0.5)
+
+
+def test_min_eigenvalues_of_points_just_outside_the_image_are_cv2s(pair):
+    # (they were 0: cv2 measures every point whose window overlaps the image as it pads it (derivatives 0
+    # beyond the border), whatever its guess; cvdeeppt still gives those points status 0)
+    prev, nxt = pair
+    pts = np.float32([[-0.6, 50], [-3, 50], [-10, 50], [-12, 50], [159.6, 60], [165, 60], [169.6, 60], [60, -8],
+                      [60, 128], [60, 130], [np.nan, 5], [1e30, 5], [60, 60]])
+    for win, flags, guess in (((21, 21), EIG, None), ((15, 9), EIG, None), ((21, 21), EIG | INIT, pts * np.nan)):
+        kw = dict(winSize=win, maxLevel=2, flags=flags)
+        ref = cv2.calcOpticalFlowPyrLK(prev, nxt, pts, None if guess is None else guess.copy(), **kw)[2]
+        out, st, err = calcOpticalFlowDeep(prev, nxt, pts, None if guess is None else guess.copy(), **kw)
+        np.testing.assert_allclose(err, ref, rtol=1e-5, atol=1e-9)
+        outside = (pts[:, 0] < 0) | (pts[:, 0] > 159) | (pts[:, 1] < 0) | (pts[:, 1] > 119) | np.isnan(pts[:, 0])
+        assert (ref.ravel()[outside] > 0).sum() >= 2 and ref[-1, 0] > 0  # (cv2 measures some outside points)
+        assert not st.ravel()[outside].any()
 
 
 @pytest.mark.parametrize("kwargs, match", [
