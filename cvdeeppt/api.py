@@ -145,20 +145,97 @@ def _cv_type(img: np.ndarray) -> tuple:
     return img.shape[:2] + ((img.shape[2] if img.ndim == 3 else 1),)
 
 
+_PTS_LAYOUTS = "(N, 2), (N, 1, 2), (1, N, 2) or (N, 2, 1)"
+
+
 def _points(name: str, pts) -> np.ndarray:
-    """Check a cv2 point array: float32 (N, 2), (N, 1, 2) or (1, N, 2); return it as a plain float32
-    array (native byte order) of that shape."""
+    """Check a cv2 point array: float32 (N, 2), (N, 1, 2), (1, N, 2) or (N, 2, 1) (the layouts cv2's
+    ``checkVector(2, CV_32F)`` takes; a bare (2,) pair is not one of them, as OpenCV 4 has it); return it as
+    a plain float32 array (native byte order) of that shape."""
     if not isinstance(pts, np.ndarray):
-        raise InputError(f"{name}: expected a float32 array of shape (N, 2), (N, 1, 2) or (1, N, 2), "
-                         f"got {_describe(pts)}")
+        raise InputError(f"{name}: expected a float32 array of shape {_PTS_LAYOUTS}, got {_describe(pts)}")
     pts = np.asarray(pts)
     if pts.dtype.kind != "f" or pts.dtype.itemsize != 4:
         raise InputError(f"{name}: expected dtype float32 (as cv2.calcOpticalFlowPyrLK), got {_describe(pts)}")
     ok = (pts.ndim == 2 and pts.shape[1] == 2) or (pts.ndim == 3 and pts.shape[2] == 2
-                                                   and (pts.shape[1] == 1 or pts.shape[0] == 1))
+                                                   and (pts.shape[1] == 1 or pts.shape[0] == 1)) \
+        or (pts.ndim == 3 and pts.shape[1:] == (2, 1))
     if not ok:
-        raise InputError(f"{name}: expected shape (N, 2), (N, 1, 2) or (1, N, 2), got {_describe(pts)}")
+        raise InputError(f"{name}: expected shape {_PTS_LAYOUTS}, got {_describe(pts)}")
     return pts.astype(np.float32, copy=False)
+
+
+def _points_mat(pts: np.ndarray) -> tuple[int, int, int]:
+    """(rows, cols, channels) of the cv::Mat cv2 makes of a checked point array: a last axis of 2 of a 3-D
+    array is its channels ((N, 1, 2) is N x 1 of 2 channels); (N, 2) and (N, 2, 1) are N x 2 of one."""
+    if pts.ndim == 3 and pts.shape[2] == 2:
+        return pts.shape[0], pts.shape[1], 2
+    return pts.shape[0], 2, 1
+
+
+# the numpy dtypes cv2's binding wraps as a cv::Mat (OpenCV 5 adds bool, uint32 and uint64); int64 (and
+# uint64 before 5) it would have to cast, which it refuses for an output buffer
+_CV5 = int(cv2.__version__.split(".")[0]) >= 5
+_CV_DEPTHS = {"u1", "i1", "u2", "i2", "i4", "f2", "f4", "f8"} | ({"b1", "u4", "u8"} if _CV5 else set())
+_CV_CN_MAX = 512
+
+
+def _buffer_mat(name: str, buf: np.ndarray) -> tuple | None:
+    """What cv2's binding makes of a numpy output buffer (``nextPts``, ``status``, ``err``): ``(rows, cols,
+    channels, continuous)`` of the 2-D cv::Mat that shares its memory, or None for a Mat of other dims
+    (0-D or 4-D and up: never kept by the call); raise ``InputError`` where the binding refuses the array,
+    as it does before the call runs: read-only, a dtype it does not wrap or would cast (int64), another
+    byte order (OpenCV 5; 4.14 writes native bytes into it), or strides it cannot describe (the last axis
+    not packed, axes out of order, or of a 3-D array a row whose channels are not packed). A 1-D array is
+    an N x 1 column, as OpenCV 4 makes it (OpenCV 5's 1-D Mat differs only for a (2,) points buffer)."""
+    got = f"got {'a read-only ' if not buf.flags.writeable else ''}{_describe(buf)}"
+    if not buf.flags.writeable:
+        raise InputError(f"{name}: expected a writable array (cv2 refuses a read-only output buffer), {got}")
+    dt = buf.dtype
+    code = f"{dt.kind}{dt.itemsize}"
+    cast = code == "i8" or (code == "u8" and not _CV5)
+    if not cast and code not in _CV_DEPTHS:
+        names = ", ".join(np.dtype(c).name for c in sorted(_CV_DEPTHS))
+        raise InputError(f"{name}: expected an output buffer of a dtype cv2 wraps ({names}), {got}")
+    sizes, strides, elem = buf.shape, buf.strides, dt.itemsize
+    nd = len(sizes)
+    # pyopencv_to's test of whether the array must be copied (which an output buffer must not be)
+    bad = cast or not dt.isnative or any(
+        (i == nd - 1 and sizes[i] > 1 and strides[i] != elem) or (i < nd - 1 and sizes[i] > 1
+                                                                   and strides[i] < strides[i + 1])
+        for i in range(nd))
+    channels = 1
+    if nd == 3 and 1 <= sizes[2] <= _CV_CN_MAX:  # the last axis of a 3-D array is the channels
+        channels = sizes[2]
+        bad |= strides[1] != elem * channels
+        sizes, strides, elem, nd = sizes[:2], strides[:2], elem * channels, 2
+    if bad:
+        why = "another byte order" if not dt.isnative else "int64, which it would have to cast" if cast else \
+            "strides it cannot describe"
+        raise InputError(f"{name}: expected an output buffer cv2 can write in place (native byte order, the "
+                         f"last axis and each row's channels packed, axes in C order); cv2 refuses {why}, {got}")
+    if nd == 1:
+        return sizes[0], 1, 1, True
+    if nd != 2:
+        return None
+    step = [0, 0]  # the Mat's steps: a length-1 axis gets the packed one (as the binding normalises them)
+    default = elem
+    for i in (1, 0):
+        step[i] = strides[i] if sizes[i] > 1 else default
+        default = step[i] * sizes[i]
+    continuous = sizes[0] <= 1 or step[1] * sizes[1] >= step[0]  # (cv::updateContinuityFlag)
+    return sizes[0], sizes[1], channels, continuous
+
+
+def _check_vector(mat) -> int:
+    """cv::Mat::checkVector(2, CV_32F, requireContinuous=true) of a float32 buffer's ``_buffer_mat``: the
+    number of points it holds, or -1."""
+    if mat is None or not mat[3]:
+        return -1
+    rows, cols, channels, _ = mat
+    if (rows == 1 or cols == 1) and channels == 2:
+        return rows * cols
+    return rows if cols == 2 and channels == 1 else -1
 
 
 def _is_int(value) -> bool:
@@ -229,19 +306,29 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         converted to grey), the same size and number of channels, at least 1x1. Any strides; read-only
         arrays are fine. Not modified.
     prevPts : ndarray
-        ``(N, 2)``, ``(N, 1, 2)`` or ``(1, N, 2)`` float32 (either byte order), (x, y) pixels, (0, 0)
-        the centre of the top-left pixel. Not modified.
+        ``(N, 2)``, ``(N, 1, 2)``, ``(1, N, 2)`` or ``(N, 2, 1)`` float32 (either byte order, any strides),
+        (x, y) pixels, (0, 0) the centre of the top-left pixel. Not modified. A bare ``(2,)`` pair is
+        refused (OpenCV 5 reads it as one point, 4.14 refuses it).
     nextPts : ndarray, optional
-        With ``cv2.OPTFLOW_USE_INITIAL_FLOW`` in ``flags``: the initial guesses, the same size as
-        ``prevPts`` (required then), in any of the three layouts. As in cv2 it is also the output
-        buffer (written and returned) when it is a writable float32 array of prevPts' shape, of either
-        ``(N, 1, 2)`` or ``(1, N, 2)`` where prevPts has one of those, or, holding the guesses, of any of
-        the three layouts; else a new array of prevPts' shape is returned. Anything but None or an array
-        is refused, as cv2 refuses it.
+        With ``cv2.OPTFLOW_USE_INITIAL_FLOW`` in ``flags``: the initial guesses, the same number as
+        ``prevPts`` (required then), in any of prevPts' layouts, C-contiguous; as in cv2 they are then
+        overwritten with the results and returned. Without the flag, as cv2's ``create``: a float32
+        buffer that cv2 wraps as the result's Mat, or its transpose, is written and returned: ``(N, 2)``
+        or ``(N, 2, 1)`` (both N x 2) for ``(N, 2)`` or ``(N, 2, 1)`` points; ``(N, 1, 2)`` or
+        ``(1, N, 2)`` (N x 1 or 1 x N of two channels) for either of those. Any other array is left
+        alone and a new one returned (of prevPts' shape; ``(N, 2)`` for ``(N, 2, 1)`` points, as cv2);
+        a kept buffer that cannot hold the points (a transposed ``(2, N)``, one with gaps between its
+        rows) is an error, as cv2 raises.
     status, err : ndarray, optional
-        Output buffers, uint8 / float32 of shape ``(N,)``, ``(1, N)``, ``(N, 1)`` or ``(N, 1, 1)``:
-        written and returned where they are writable and have such a shape and the dtype (as cv2); else
-        new ``(N, 1)`` arrays are returned.
+        Output buffers, uint8 / float32, contiguous, of N x 1 or 1 x N as cv2 wraps them: ``(N,)``,
+        ``(N, 1)``, ``(1, N)``, ``(N, 1, 1)`` or ``(1, N, 1)``: written and returned; another shape or
+        dtype gets a new ``(N, 1)`` array, the buffer left alone; a non-contiguous buffer of such a shape
+        and dtype is an error (cv2 asserts it).
+        Any of the three that cv2's binding refuses is an ``InputError`` before anything runs (also with
+        empty ``prevPts``), as cv2 raises ``cv2.error``: read-only, a dtype it does not wrap (int64,
+        complex, object; bool, uint32 and uint64 too under OpenCV 4), another byte order (OpenCV 5
+        refuses it; 4.14 writes native bytes into it), or strides it cannot describe (the last axis not
+        packed, axes out of C order, or channels not packed); anything but None or an array too.
     winSize : (int, int)
         Both sides in [3, 1024]. Window of the final Lucas-Kanade refinement (seeded by the deep
         estimate, kept only where it moves the point at most 24 px and tracks back to within 0.75 px
@@ -279,7 +366,8 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     Returns
     -------
     nextPts : ndarray
-        float32, the shape of ``prevPts``. Points that are not finite or lie outside the image (huge
+        float32, the shape of ``prevPts`` (``(N, 2)`` for ``(N, 2, 1)``, as cv2), or the buffer it was
+        written into. Points that are not finite or lie outside the image (huge
         coordinates included) come back as given with status 0; so do points whose initial guess is
         not finite. A point not found whose own match scored under 0.75 (the tracker's
         ``trust_threshold``) is placed by the median motion of its 8 nearest found points where those
@@ -316,7 +404,11 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     if any(isinstance(a, cv2.UMat) for a in (prevImg, nextImg, prevPts, nextPts, status, err)):
         # as cv2: UMat arguments give UMat results (the network runs on the arrays they hold; a UMat
         # buffer is not written, its result comes back as a new UMat)
-        # (nor a numpy buffer: cv2 does not write one beside UMat images, and neither does this)
+        # (nor a numpy buffer: cv2 does not write one beside UMat images, and neither does this; but what its
+        # binding cannot wrap, read-only, int64, strides, it refuses there too, and so does this)
+        for name, a in (("nextPts", nextPts), ("status", status), ("err", err)):
+            if isinstance(a, np.ndarray):
+                _buffer_mat(name, a)
         buffers = [_from_umat(a) if isinstance(a, cv2.UMat) else None if isinstance(a, np.ndarray) else a
                    for a in (nextPts, status, err)]  # (anything else is checked, and refused, as without UMat)
         if _is_int(flags) and flags & cv2.OPTFLOW_USE_INITIAL_FLOW:  # the guesses, read whatever holds them
@@ -335,48 +427,58 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
     win = _win_size(winSize)
     crit = _criteria(criteria)
     min_eig = _min_eig(minEigThreshold)
+    mats = {}
     for name, buffer in (("nextPts", nextPts), ("status", status), ("err", err)):
         if buffer is not None and not isinstance(buffer, np.ndarray):  # (cv2 refuses these too)
             raise InputError(f"{name}: expected None or a numpy array (an output buffer), got {_describe(buffer)}")
+        # as cv2's binding, before anything runs (empty prevPts too): a buffer it cannot wrap is an error
+        mats[name] = None if buffer is None else _buffer_mat(name, buffer)
     initial = bool(flags & cv2.OPTFLOW_USE_INITIAL_FLOW)
     _check_model_device(model, device)
-    if len(pts) == 0:  # (cv2 neither reads nor needs the guesses then)
+    n = len(pts)
+    if n == 0:  # (cv2 neither reads nor needs the guesses then)
         return None, None, None
     guess = None
     if initial:
         if nextPts is None:
             raise InputError("nextPts: expected the initial guesses (flags has OPTFLOW_USE_INITIAL_FLOW), got None")
         guess = _points("nextPts", nextPts).reshape(-1, 2)
-        if len(guess) != len(pts):
-            raise InputError(f"nextPts: expected {len(pts)} points (as prevPts) with OPTFLOW_USE_INITIAL_FLOW, "
+        if len(guess) != n:
+            raise InputError(f"nextPts: expected {n} points (as prevPts) with OPTFLOW_USE_INITIAL_FLOW, "
                              f"got {len(guess)}")
+        if _check_vector(mats["nextPts"]) != n:  # (a row-strided view: cv2 reads and writes it in place)
+            raise InputError(f"nextPts: expected the initial guesses in a C-contiguous array (cv2 writes the "
+                             f"results over them), got a non-contiguous {_describe(nextPts)}")
+    # the buffers cv2 writes in place, decided as its Mat::create does: the result's layout, or the transposed
+    # one (a contiguous buffer); then a points buffer must hold the points, status and err be contiguous
+    rows, cols, channels = _points_mat(pts_in)
+    out_shape = (rows, cols) if channels == 1 else (rows, cols, channels)  # what cv2 returns for new points
+    keep_pts = initial or _kept(mats["nextPts"], nextPts, np.float32, (rows, cols), channels)
+    if keep_pts and not initial and _check_vector(mats["nextPts"]) != n:
+        raise InputError(f"nextPts: expected an output buffer that holds the {n} points, as {out_shape} float32 "
+                         f"(cv2 keeps this one, of the transposed layout or with gaps between its rows, then refuses "
+                         f"it), got {_describe(nextPts)}")
+    keep = {"status": _kept(mats["status"], status, np.uint8, (n, 1), 1),
+            "err": _kept(mats["err"], err, np.float32, (n, 1), 1)}
+    for name, buffer in (("status", status), ("err", err)):
+        if keep[name] and not mats[name][3]:
+            raise InputError(f"{name}: expected a C-contiguous output buffer (cv2 asserts it), got a "
+                             f"non-contiguous {_describe(buffer)}")
     tracker = get_tracker(model, device)
     prev, nxt = _to_gray(prev_img), _to_gray(next_img)
     colour = prev_img.ndim == 3 and prev_img.shape[2] > 1  # cv2's texture measure sums over the channels
     result = tracker.track(
         prev, nxt, pts, None if guess is None else guess.copy(), level, win, crit, min_eig,
         min_eigenvalues=bool(flags & cv2.OPTFLOW_LK_GET_MIN_EIGENVALS), prev_image=prev_img if colour else None)
-    n = len(pts)
-    out_pts = result.points.reshape(pts_in.shape)
+    out_pts = result.points.reshape(out_shape)
     out_status = result.found.astype(np.uint8).reshape(n, 1)
     if flags & cv2.OPTFLOW_LK_GET_MIN_EIGENVALS:
         out_err = result.min_eig.reshape(n, 1)
     else:
         out_err = np.where(result.found | (result.score > 0), 1.0 - result.score, 0.0).astype(np.float32)
         out_err = out_err.reshape(n, 1)
-    # the buffers cv2 writes in place (and returns): for the points, one of prevPts' shape, or of either
-    # (N, 1, 2) / (1, N, 2) where prevPts has one of those, or, holding the guesses, any of the three
-    # layouts; for status and err, (N,), (1, N), (N, 1) or (N, 1, 1)
-    layouts = {(n, 2), (n, 1, 2), (1, n, 2)}
-    if initial:
-        pts_shapes = layouts
-    elif pts_in.shape in ((n, 1, 2), (1, n, 2)):
-        pts_shapes = {(n, 1, 2), (1, n, 2)}
-    else:
-        pts_shapes = {pts_in.shape}
-    vector_shapes = {(n,), (1, n), (n, 1), (n, 1, 1)}
-    return (_into(nextPts, out_pts, pts_shapes), _into(status, out_status, vector_shapes),
-            _into(err, out_err, vector_shapes))
+    return (_into(nextPts, out_pts, keep_pts), _into(status, out_status, keep["status"]),
+            _into(err, out_err, keep["err"]))
 
 
 def _from_umat(a):
@@ -384,11 +486,17 @@ def _from_umat(a):
     return a.get() if isinstance(a, cv2.UMat) else a
 
 
-def _into(buffer, value: np.ndarray, shapes) -> np.ndarray:
-    """Write ``value`` into a caller's output buffer where cv2 would (a writable array of one of ``shapes``
-    and ``value``'s dtype) and return the buffer; else return ``value``."""
-    if isinstance(buffer, np.ndarray) and buffer.shape in shapes and buffer.dtype == value.dtype \
-            and buffer.flags.writeable:
+def _kept(mat, buffer, dtype, size: tuple[int, int], channels: int) -> bool:
+    """Whether cv2's ``create(size, type, allowTransposed=true)`` keeps this buffer (its ``_buffer_mat``):
+    of the type, and of the size, or of the transposed size where it is contiguous."""
+    return mat is not None and buffer.dtype == dtype and mat[2] == channels and (
+        mat[:2] == size or (mat[3] and mat[:2] == size[::-1]))
+
+
+def _into(buffer, value: np.ndarray, keep: bool) -> np.ndarray:
+    """Write ``value`` into a caller's output buffer where cv2 would (``keep``) and return the buffer;
+    else return ``value``."""
+    if keep:
         buffer[...] = value.reshape(buffer.shape)
         return buffer
     return value

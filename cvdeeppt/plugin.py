@@ -203,7 +203,7 @@ class SparseDeepOpticalFlow:
         prevImg, nextImg : ndarray
             ``(H, W)`` grey or ``(H, W, 3)`` BGR uint8, the same shape.
         prevPts : ndarray
-            ``(N, 2)``, ``(N, 1, 2)`` or ``(1, N, 2)`` float32, (x, y) pixels.
+            ``(N, 2)``, ``(N, 1, 2)``, ``(1, N, 2)`` or ``(N, 2, 1)`` float32, (x, y) pixels.
         nextPts : ndarray or None
             Initial guesses with ``OPTFLOW_USE_INITIAL_FLOW``, and the output buffer when it fits.
         status, err : ndarray, optional

@@ -78,35 +78,89 @@ def test_output_buffers_are_written_like_cv2(pair):
     assert out[0] is buf_pts and out[1] is buf_st and out[2] is buf_err
 
 
-LAYOUTS = [(3, 2), (3, 1, 2), (1, 3, 2)]
+LAYOUTS = [(3, 2), (3, 1, 2), (1, 3, 2), (3, 2, 1)]
+
+
+def _outcome(flow, prev, nxt, pts, buffers, flags=0):
+    """What a call gives: "raises", or per output its shape, dtype and whether it is the buffer passed."""
+    try:
+        out = flow(prev, nxt, pts, *buffers, flags=flags)
+    except (cv2.error, InputError):
+        return "raises"
+    if all(o is None for o in out):
+        return []
+    return [(o.shape, o.dtype, o is b) for o, b in zip(out, buffers + (None,) * (3 - len(buffers)))]
 
 
 @pytest.mark.parametrize("initial", [False, True])
-@pytest.mark.parametrize("buffer_shape", LAYOUTS + [(6,)])
+@pytest.mark.parametrize("buffer_shape", LAYOUTS + [(6,), (2, 3), (2, 3, 1), (1, 3, 1, 2)])
 @pytest.mark.parametrize("pts_shape", LAYOUTS)
 def test_a_points_buffer_is_written_where_cv2_writes_it(pair, pts_shape, buffer_shape, initial):
-    # (only a buffer of prevPts' exact shape was written; a guess laid out otherwise came back unrefined)
+    # (only a buffer of prevPts' exact shape was written; a guess laid out otherwise came back unrefined;
+    # (N, 2, 1) points and buffers were refused, and cv2 writes those: an N x 2 Mat, or keeps a transposed
+    # (2, N) one and then refuses it)
     prev, nxt = pair
     pts = np.float32([[60, 60], [80, 50], [100, 70]])
-    flags = cv2.OPTFLOW_USE_INITIAL_FLOW if initial else 0
+    flags = INIT if initial else 0
     results = []
     for flow in (cv2.calcOpticalFlowPyrLK, calcOpticalFlowDeep):
         buf = (pts + np.float32([2.5, -1.5])).reshape(buffer_shape)
-        try:
-            out = flow(prev, nxt, pts.reshape(pts_shape), buf, flags=flags)[0]
-        except (cv2.error, InputError):
-            results.append("raises")
-            continue
-        results.append((out is buf, out.shape))
-        if out is buf:
+        results.append(_outcome(flow, prev, nxt, pts.reshape(pts_shape), (buf,), flags))
+        if results[-1] != "raises" and results[-1][0][2]:
             np.testing.assert_allclose(buf.reshape(-1, 2), pts + np.float32([2.5, -1.5]), atol=0.5)
     assert results[1] == results[0]
 
 
-@pytest.mark.parametrize("shape", [(3,), (1, 3), (3, 1), (3, 1, 1), (1, 1, 3), (4,)])
-@pytest.mark.parametrize("dtype", [np.uint8, np.int32, np.float32, np.float64])
+@pytest.mark.parametrize("initial", [False, True])
+@pytest.mark.parametrize("buffer_shape", [None, (1, 2), (1, 1, 2), (1, 2, 1), (2, 1), (1, 1, 1, 2)])
+@pytest.mark.parametrize("pts_shape", [(1, 2), (1, 1, 2), (1, 2, 1)])
+def test_a_single_points_buffer_is_written_where_cv2_writes_it(pair, pts_shape, buffer_shape, initial):
+    if buffer_shape is None and initial:
+        return
+    prev, nxt = pair
+    pt = np.float32([[60, 60]])
+    results = []
+    for flow in (cv2.calcOpticalFlowPyrLK, calcOpticalFlowDeep):
+        buf = None if buffer_shape is None else (pt + np.float32([2.5, -1.5])).reshape(buffer_shape)
+        results.append(_outcome(flow, prev, nxt, pt.reshape(pts_shape), (buf,), INIT if initial else 0))
+    assert results[1] == results[0]
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_points_of_shape_n_2_1_are_taken_as_cv2_takes_them(pair, n):
+    # (an (N, 2, 1) prevPts or guess was an InputError; cv2 reads it as an N x 2 Mat, returns (N, 2) points
+    # for it, and writes an (N, 2, 1) guess in place)
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [100, 70]])[:n]
+    guess = pts + np.float32([2.5, -1.5])
+    for p, g, flags in ((pts.reshape(n, 2, 1), None, 0), (pts.reshape(n, 2, 1), guess.reshape(n, 2, 1), INIT),
+                        (pts, guess.reshape(n, 2, 1), INIT), (pts.reshape(n, 1, 2), guess.reshape(n, 2, 1), INIT)):
+        outs = []
+        for flow in (cv2.calcOpticalFlowPyrLK, calcOpticalFlowDeep):
+            buf = None if g is None else g.copy()
+            out = flow(prev, nxt, p, buf, flags=flags)
+            outs.append([(o.shape, o.dtype, o is buf) for o in out])
+            np.testing.assert_allclose(out[0].reshape(-1, 2), guess, atol=0.5)
+        assert outs[1] == outs[0]
+        assert outs[0][0][0] == ((n, 2) if g is None else (n, 2, 1))
+
+
+def test_a_bare_pair_is_not_a_point_as_in_opencv_4(pair):
+    # (kept on purpose: OpenCV 5 reads a (2,) array as one point, 4.14 refuses it; cvdeeppt refuses it under
+    # both, as prevPts, as a guess and as a points buffer, so that it behaves alike under both)
+    prev, nxt = pair
+    pt = np.float32([[60, 60]])
+    for p, buf, flags in ((pt.reshape(2), None, 0), (pt, pt.reshape(2).copy(), INIT), (pt, pt.reshape(2).copy(), 0)):
+        cv2_takes = _outcome(cv2.calcOpticalFlowPyrLK, prev, nxt, p, (buf,), flags) != "raises"
+        assert cv2_takes == (int(cv2.__version__.split(".")[0]) >= 5)
+        with pytest.raises(InputError, match="^(prevPts|nextPts): expected"):
+            calcOpticalFlowDeep(prev, nxt, p, None if buf is None else buf.copy(), flags=flags)
+
+
+@pytest.mark.parametrize("shape", [(3,), (1, 3), (3, 1), (3, 1, 1), (1, 3, 1), (1, 1, 3), (3, 1, 1, 1), (4,)])
+@pytest.mark.parametrize("dtype", [np.uint8, np.int32, np.float32, np.float64, np.float16, np.int8])
 def test_status_and_err_buffers_are_written_where_cv2_writes_them(pair, shape, dtype):
-    # (only (N, 1) ones were written: an (N,) status buffer stayed as it was)
+    # (only (N, 1) ones were written: an (N,) status buffer stayed as it was; then (1, N, 1) ones were not)
     prev, nxt = pair
     pts = np.float32([[60, 60], [80, 50], [100, 70]])
     got = []
@@ -117,6 +171,84 @@ def test_status_and_err_buffers_are_written_where_cv2_writes_them(pair, shape, d
         if s is st:
             assert set(st.ravel().tolist()) <= {0, 1}
     assert got[1] == got[0]
+
+
+def _read_only(a):
+    a = a.copy()
+    a.setflags(write=False)
+    return a
+
+
+def _rows_apart(a):  # the same shape, its rows 2 apart: a layout cv2 wraps, then finds non-contiguous
+    big = np.zeros((2 * a.shape[0],) + a.shape[1:], a.dtype)
+    big[::2] = a
+    return big[::2]
+
+
+def _last_axis_strided(a):  # the last axis 2 apart: a layout cv2's binding cannot wrap for an output
+    big = np.zeros(a.shape[:-1] + (2 * a.shape[-1],), a.dtype)
+    big[..., ::2] = a
+    return big[..., ::2]
+
+
+BAD_BUFFERS = {"read-only": _read_only, "rows apart": _rows_apart, "last axis strided": _last_axis_strided,
+               "int64": lambda a: a.astype(np.int64)}
+
+
+@pytest.mark.parametrize("initial", [False, True])
+@pytest.mark.parametrize("kind", sorted(BAD_BUFFERS))
+@pytest.mark.parametrize("name", ["nextPts", "status", "err"])
+def test_buffers_cv2_cannot_write_are_refused_as_cv2_refuses_them(pair, name, kind, initial):
+    # (a non-contiguous buffer was written and a read-only or int64 one replaced by a new array, where cv2
+    # raises cv2.error: "marked as output argument, but provided NumPy array marked as readonly", "Layout of
+    # the output array ... is incompatible with cv::Mat", or its isContinuous / checkVector assertions)
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [100, 70]]).reshape(-1, 1, 2)
+    good = {"nextPts": pts + np.float32([2.5, -1.5]), "status": np.full((3, 1), 7, np.uint8),
+            "err": np.full((3, 1), 7, np.float32)}
+    flags = INIT if initial else 0
+    for flow, error in ((cv2.calcOpticalFlowPyrLK, cv2.error), (calcOpticalFlowDeep, InputError)):
+        buffers = dict(good, **{name: BAD_BUFFERS[kind](good[name])})
+        before = buffers[name].copy()
+        if name != "nextPts" and not initial:
+            buffers["nextPts"] = None
+        with pytest.raises(error, match=None if error is cv2.error else f"^{name}: expected"):
+            flow(prev, nxt, pts, buffers["nextPts"], buffers["status"], buffers["err"], flags=flags)
+        np.testing.assert_array_equal(buffers[name], before)  # not written
+    # with no points: the binding's refusals (read-only, int64, strides) come before anything runs, as cv2's
+    empty = [_outcome(flow, prev, nxt, pts[:0], tuple(b if k == name else None for k, b in buffers.items()))
+             for flow in (cv2.calcOpticalFlowPyrLK, calcOpticalFlowDeep)]
+    assert empty[1] == empty[0]
+
+
+def test_buffers_of_another_byte_order_are_refused(pair):
+    # (OpenCV 5 refuses them ("Layout of the output array"); 4.14 writes native bytes into them, values that
+    # read back wrong; cvdeeppt refuses them under both)
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [100, 70]])
+    for name, kwargs in (("nextPts", dict(nextPts=pts.astype(">f4"))), ("err", dict(err=np.zeros((3, 1), ">f4")))):
+        for flags in (0, INIT) if name == "nextPts" else (0,):
+            if int(cv2.__version__.split(".")[0]) >= 5:
+                with pytest.raises(cv2.error):
+                    cv2.calcOpticalFlowPyrLK(prev, nxt, pts, flags=flags, **kwargs)
+            with pytest.raises(InputError, match=f"^{name}: expected .*native byte order"):
+                calcOpticalFlowDeep(prev, nxt, pts, flags=flags, **kwargs)
+
+
+def test_buffers_cv2_wraps_but_does_not_keep_are_left_alone(pair):
+    # a contiguous buffer of another size or dtype, or a strided one of a layout cv2 replaces: a new array,
+    # the buffer untouched, as cv2
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [100, 70]]).reshape(-1, 1, 2)
+    for buffers in ((np.zeros((3, 4), np.float32)[:, :2],), (None, np.zeros((6, 1), np.float64)[::2]),
+                    (np.zeros((5, 1, 2), np.float32),), (None, None, np.zeros((1, 1, 3), np.float32))):
+        results = []
+        for flow in (cv2.calcOpticalFlowPyrLK, calcOpticalFlowDeep):
+            copies = tuple(None if b is None else b.copy() for b in buffers)
+            results.append(_outcome(flow, prev, nxt, pts, buffers))
+            for b, c in zip(buffers, copies):
+                assert b is None or np.array_equal(b, c)
+        assert results[1] == results[0]
 
 
 def test_output_arguments_that_are_not_arrays_are_refused_as_cv2_refuses_them(pair):
@@ -420,3 +552,17 @@ def test_numpy_buffers_beside_umat_images_are_not_written_as_cv2(pair):
         out = flow(cv2.UMat(prev), cv2.UMat(nxt), pts, g, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         np.testing.assert_array_equal(g, guess)  # read as the guesses, not written
         np.testing.assert_allclose(out[0].get(), guess, atol=0.5)
+
+
+@pytest.mark.parametrize("name, kind", [(name, kind) for name in ("nextPts", "status", "err")
+                                        for kind in ("read-only", "int64")] + [("nextPts", "last axis strided")])
+def test_numpy_buffers_cv2_cannot_wrap_are_refused_beside_umat_images_too(pair, name, kind):
+    # (they were ignored: cv2's binding refuses them beside UMat images as well)
+    prev, nxt = pair
+    pts = np.float32([[60, 60], [80, 50], [100, 70]]).reshape(-1, 1, 2)
+    good = {"nextPts": pts + np.float32([2.5, -1.5]), "status": np.zeros((3, 1), np.uint8),
+            "err": np.zeros((3, 1), np.float32)}
+    for flow, error in ((cv2.calcOpticalFlowPyrLK, cv2.error), (calcOpticalFlowDeep, InputError)):
+        buffers = {k: BAD_BUFFERS[kind](v) if k == name else None for k, v in good.items()}
+        with pytest.raises(error, match=None if error is cv2.error else f"^{name}: expected"):
+            flow(cv2.UMat(prev), cv2.UMat(nxt), pts, buffers["nextPts"], buffers["status"], buffers["err"])

@@ -197,7 +197,7 @@ criterias, flag_values, thresholds = _or_bad(GOOD_CRIT, BAD_CRIT), _or_bad(GOOD_
 
 # -- calcOpticalFlowDeep ---------------------------------------------------------------------------
 
-def _check_flow(out, prev, pts, flags):
+def _check_flow(out, prev, pts, flags, guess=None):
     """The documented outputs of calcOpticalFlowDeep for these (valid) inputs."""
     n = np.size(pts) // 2
     if n == 0:
@@ -205,7 +205,9 @@ def _check_flow(out, prev, pts, flags):
         return
     new, status, err = out
     p = np.asarray(pts, np.float32).reshape(-1, 2)
-    assert new.shape == np.shape(pts) and new.dtype == np.float32
+    # the guesses' buffer where they were written in place; else prevPts' shape, (N, 2) for (N, 2, 1) as cv2
+    shape = np.shape(guess) if new is guess else (n, 2) if np.shape(pts)[1:] == (2, 1) else np.shape(pts)
+    assert new.shape == shape and new.dtype == np.float32
     assert status.shape == (n, 1) and status.dtype == np.uint8 and set(np.unique(status)) <= {0, 1}
     assert err.shape == (n, 1) and err.dtype == np.float32 and np.isfinite(err).all() and (err >= 0).all()
     if not flags & EIG:
@@ -248,7 +250,7 @@ def test_calc_optical_flow_deep_any_input(pair, pts, guess, win, level, crit, fl
     """Anything at all: InputError naming the argument, or the documented outputs."""
     out = _run_flow(*pair, pts, guess, win, level, crit, flags, min_eig, buffers)
     if out is not None:
-        _check_flow(out, pair[0], pts, flags)
+        _check_flow(out, pair[0], pts, flags, guess)
 
 
 @settings(FUZZ, max_examples=100)
@@ -259,10 +261,12 @@ def test_calc_optical_flow_deep_valid_input(pair, data, win, level, crit, flags,
     size = pair[0].shape
     pts = data.draw(point_arrays(size=size, valid=True))
     n = np.size(pts) // 2
-    guess = data.draw(point_arrays(n=n, size=size, valid=True)).reshape(np.shape(pts)) if flags & INIT else None
+    # (the guesses are also the output buffer: cv2 takes them writable, in native byte order, as a copy gives)
+    guess = data.draw(point_arrays(n=n, size=size, valid=True)).reshape(np.shape(pts)).astype(np.float32) \
+        if flags & INIT else None
     out = _run_flow(*pair, pts, guess, win, level, crit, flags, min_eig, buffers)
     assert out is not None
-    _check_flow(out, pair[0], pts, flags)
+    _check_flow(out, pair[0], pts, flags, guess)
 
 
 # -- goodFeaturesToTrackDeep -----------------------------------------------------------------------
