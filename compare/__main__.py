@@ -21,7 +21,8 @@ import numpy as np
 from tqdm import tqdm
 
 from .benchmark import evaluate, load_methods
-from .datasets import DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, write_default
+from .datasets import (DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, read_stereo,
+                       write_default)
 from .methods import (DEFAULT_METHODS, LK_PARAMS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable,
                       options_json, parse_deep_options, set_deep_options, set_deep_weights)
 from .report import NO_PLOTS, make_out_folder, markdown_tables, plots_available, write_outputs
@@ -71,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="FlyingChairs folder (searched recursively)")
     g.add_argument("--hpatches", metavar="ROOT", action="append", default=[],
                    help="HPatches sequence folder or a folder of sequences")
+    g.add_argument("--stereo", metavar="ROOT", action="append", default=[],
+                   help="rectified stereo pairs, left/NAME and right/NAME (real data without tracks, checked by "
+                        "their epipolar lines)")
     p.add_argument("--methods", type=_methods_arg, default=list(DEFAULT_METHODS),
                    help=f"comma-separated, from {','.join(METHOD_NAMES)} (default: {','.join(DEFAULT_METHODS)})")
     p.add_argument("--weights", metavar="FILE", default=None,
@@ -116,7 +120,7 @@ def _read_all(args) -> list:
     datasets, taken = [], set()
     readers = [("kitti", lambda r: [read_kitti(r, args.kitti_gt)]), ("sintel", read_sintel),
                ("chairs", lambda r: [read_chairs(r)]), ("hpatches", lambda r: [read_hpatches(r)]),
-               ("mis", lambda r: [read_mis(r)])]
+               ("mis", lambda r: [read_mis(r)]), ("stereo", lambda r: [read_stereo(r)])]
     for key, reader in readers:
         for root in getattr(args, key):
             try:
@@ -154,7 +158,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 def _run(args, argv) -> int:
     t0 = time.perf_counter()
-    given = any(getattr(args, k) for k in ("kitti", "mis", "sintel", "chairs", "hpatches"))
+    given = any(getattr(args, k) for k in ("kitti", "mis", "sintel", "chairs", "hpatches", "stereo"))
     if args.points is not None and args.points <= 0:
         _log.error("--points must be positive, got %d", args.points)
         return 2

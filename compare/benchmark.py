@@ -12,8 +12,9 @@ from tqdm import tqdm
 from .datasets.base import Dataset, HomographySample
 from .datasets.io import DatasetError
 from .methods import METHOD_NAMES, MethodUnavailable, get_method, to_gray
-from .metrics import backprojection_error, endpoint_error, flow_summary, mis_summary, track_summary
-from .protocols import MOTION_JUMP, run_flow_pair, run_homography_pair, run_tracks
+from .metrics import (backprojection_error, endpoint_error, epipolar_error, flow_summary, mis_summary, stereo_summary,
+                      track_summary)
+from .protocols import MOTION_JUMP, run_flow_pair, run_homography_pair, run_stereo_pair, run_tracks
 
 __all__ = ["DatasetResult", "Qualitative", "load_methods", "evaluate", "pair_rng"]
 
@@ -23,13 +24,17 @@ _log = logging.getLogger("compare")
 @dataclass
 class Qualitative:
     """One pair kept for the qualitative figure: ``image`` ``(H, W)`` uint8 gray image 1, ``p0``
-    ``(N, 2)`` points, ``gt`` ``(N, 2)`` true positions, ``pred`` per method ``(N, 2)``."""
+    ``(N, 2)`` points, ``gt`` ``(N, 2)`` true positions, ``pred`` per method ``(N, 2)``; ``errors`` per
+    method ``(N,)`` px where the error is not the distance to ``gt`` (stereo pairs: the epipolar error),
+    with ``what`` naming it."""
 
     name: str
     image: np.ndarray
     p0: np.ndarray
     gt: np.ndarray
     pred: Dict[str, np.ndarray]
+    errors: Optional[Dict[str, np.ndarray]] = None
+    what: str = "of the truth"
 
 
 @dataclass
@@ -44,7 +49,8 @@ class DatasetResult:
         ``{subset: {method: {metric: value}}}`` (what goes into ``results.json``).
     errors : dict
         ``{method: (N,) float64}`` errors of all points of the main subset, for the accuracy curve
-        (end-point error for flow/homography sets, back-projection error for MIS).
+        (end-point error for flow/homography sets, back-projection error for MIS, epipolar error for
+        stereo pairs).
     qualitative : Qualitative or None
     n_items : int
         Pairs (or MIS pairs and track sequences) that were evaluated.
@@ -230,6 +236,37 @@ def _mis(ds: Dataset, methods, n, seed, failed, bar) -> DatasetResult:
     return res
 
 
+def _stereo(ds: Dataset, methods, n, seed, failed, bar) -> DatasetResult:
+    res = DatasetResult(ds.name, ds.kind, ds.family)
+    acc = _Acc()
+    for item in ds.items:
+        bar.set_postfix_str(f"{ds.name} {item.name}", refresh=False)
+        try:
+            left, right = item.load()
+        except DatasetError as e:
+            _log.warning("%s; pair skipped", e)
+            bar.update(1)
+            continue
+        active = {k: v for k, v in methods.items() if k not in failed}
+        run = run_stereo_pair(left, right, active, n, pair_rng(seed, ds.name, item.name))
+        _note_failures(run.failed, failed, ds.name, item.name)
+        bar.update(1)
+        if len(run.p0) == 0:
+            _log.warning("%s %s: no point far enough from the left border; pair skipped", ds.name, item.name)
+            continue
+        res.n_items += 1
+        errors = {m: epipolar_error(run.p0, run.pred[m]) for m in run.pred}
+        for m, err in errors.items():
+            acc.add(m, err, run.status[m], [run.seconds[m]], {"all": np.ones(len(err), bool)})
+        if res.qualitative is None and run.pred:
+            res.qualitative = Qualitative(f"{ds.name} {item.name}", to_gray(left), run.p0, run.gt, dict(run.pred),
+                                          errors, "of the epipolar line")
+    if acc.err:
+        res.metrics["epipolar"] = {m: stereo_summary(*acc.cat(m, "all")) for m in acc.err if m not in failed}
+        res.errors = {m: np.concatenate(acc.err[m]) for m in acc.err if m not in failed}
+    return res
+
+
 def _n_items(ds: Dataset) -> int:
     if ds.kind == "mis":
         return sum(len(s.homographies) + (s.tracks is not None) for s in ds.items)
@@ -267,6 +304,8 @@ def evaluate(datasets: Sequence[Dataset], methods: Dict[str, object], points: in
         for ds in datasets:
             if ds.kind == "mis":
                 r = _mis(ds, methods, points, seed, failed, bar)
+            elif ds.kind == "stereo":
+                r = _stereo(ds, methods, points, seed, failed, bar)
             else:
                 r = _flow_like(ds, methods, points, seed, max_motion, failed, bar)
             if r.n_items == 0:

@@ -4,7 +4,8 @@ Each argument is an output folder of ``python -m compare`` (its ``results.json``
 For every run after the first, and every method and dataset the run shares with ``BASE``, prints the
 change of the main accuracy figures in percentage points: within 1 / 2 / 3 px (``acc1`` to ``acc3``),
 the share kept (status 1) and the kept points' share within 3 px (``acc3_kept``) on flow and homography
-sets, the inliers within 3 / 5 px on MIS sets.
+sets, the inliers within 3 / 5 px on MIS sets, on stereo pairs the points within 1 / 3 px of their row at a
+positive disparity (``epi1``, ``epi3``).
 ``BASE``'s own figures head the table. A run is named by the ``--option`` values it has and ``BASE``
 lacks (``run.json``'s ``deep_options``), else by its folder. This is how an option's alternatives are
 compared: one ``python -m compare ... --option KEY=VALUE`` run per value against the run without it,
@@ -26,7 +27,8 @@ __all__ = ["main", "build_parser", "load_run", "run_label", "differences", "mark
 # main subset -> the figures compared there (label, key in results.json)
 FIGURES = {"all": (("1 px", "acc1"), ("2 px", "acc2"), ("3 px", "acc3"), ("kept", "kept"),
                    ("kept 3 px", "acc3_kept")),
-           "homography": (("inl. 3 px", "inlier3"), ("inl. 5 px", "inlier5"), ("kept", "kept"))}
+           "homography": (("inl. 3 px", "inlier3"), ("inl. 5 px", "inlier5"), ("kept", "kept")),
+           "epipolar": (("row 1 px", "epi1"), ("row 3 px", "epi3"), ("kept", "kept"))}
 
 
 class RunError(ValueError):

@@ -25,6 +25,8 @@ __all__ = [
     "inlier_share",
     "mis_summary",
     "track_summary",
+    "epipolar_error",
+    "stereo_summary",
     "accuracy_curve",
 ]
 
@@ -225,6 +227,65 @@ def track_summary(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray, evaluat
     out["survival"] = kept_share(alive)
     out["seconds"] = _mean(np.asarray(list(seconds), np.float64))
     out["n_tracks"] = int(np.asarray(alive).size)
+    out["n_points"] = int(err.size)
+    return out
+
+
+def epipolar_error(src: np.ndarray, tracked: np.ndarray) -> np.ndarray:
+    """The rectified-stereo error of a left point ``p_i`` tracked to ``q_i`` in the right image: its
+    distance from the epipolar line, ``e_i = |q_iy - p_iy|``, where the disparity ``p_ix - q_ix`` is
+    positive, ``inf`` elsewhere (a point at or right of where it was is wrong: nothing in front of a
+    rectified pair has a disparity of 0 or less). A necessary condition only: a wrong match on the
+    right row, left of the point, has ``e_i = 0``.
+
+    Parameters
+    ----------
+    src, tracked : numpy.ndarray
+        ``(N, 2)`` ``(x, y)``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(N,)`` float64 px; ``inf`` where the disparity is not positive or ``tracked`` not finite.
+    """
+    p = np.asarray(src, np.float64).reshape(-1, 2)
+    q = np.asarray(tracked, np.float64).reshape(-1, 2)
+    if p.shape != q.shape:
+        raise ValueError(f"src {p.shape} and tracked {q.shape} differ")
+    with np.errstate(invalid="ignore"):
+        e = np.abs(q[:, 1] - p[:, 1])
+        e[~((p[:, 0] - q[:, 0]) > 0) | ~np.isfinite(e)] = np.inf
+    return e
+
+
+def stereo_summary(err: np.ndarray, status: np.ndarray, seconds: Sequence[float]) -> Dict[str, float]:
+    """The rectified-stereo metrics of one method.
+
+    Parameters
+    ----------
+    err : numpy.ndarray
+        ``(N,)`` :func:`epipolar_error` of all sampled points.
+    status : numpy.ndarray
+        ``(N,)`` bool.
+    seconds : sequence of float
+        Wall time of each call.
+
+    Returns
+    -------
+    dict
+        ``epi1, epi2, epi3, epi5``: share of all points on the epipolar line within k px, at a positive
+        disparity (:func:`accuracy` of ``err``; a lost point counts with the position returned);
+        ``kept``; ``epi1_kept`` (:func:`accuracy_kept` at 1 px); ``disparity_positive``: share at a positive
+        disparity; ``median_epi``: :func:`median_error` of ``err`` (``inf`` counted as such);
+        ``seconds`` (mean per call); ``n_points``.
+    """
+    err, status = np.asarray(err, np.float64), np.asarray(status, bool)
+    out = {f"epi{k}": accuracy(err, k) for k in FLOW_THRESHOLDS}
+    out["kept"] = kept_share(status)
+    out["epi1_kept"] = accuracy_kept(err, status, 1)
+    out["disparity_positive"] = _mean(np.isfinite(err))
+    out["median_epi"] = median_error(err)
+    out["seconds"] = _mean(np.asarray(list(seconds), np.float64))
     out["n_points"] = int(err.size)
     return out
 

@@ -7,6 +7,10 @@
   most ``n`` per pair (a seeded random subset when there are more).
 - Flow sets also report the points at a motion boundary (``jump>X``, :func:`flow_jump`).
 - MIS tracks: the annotated tracks, started at their first visible frame and tracked frame to frame.
+- Rectified stereo pairs (real data without tracks): points at Harris corners and SIFT keypoints of
+  the left image, moved as above, tracked from the left image to the right one, and kept where their
+  match can lie inside the right image (see :func:`stereo_margin`); a method's result is judged by the
+  epipolar geometry alone (same row, positive disparity; :func:`~compare.metrics.epipolar_error`).
 
 All methods see the same points and the same gray images.
 """
@@ -23,7 +27,8 @@ from .metrics import apply_homography
 from .methods import to_gray
 
 __all__ = ["MOTION_JUMP", "JUMP_RADIUS", "POINT_OFFSET", "PairRun", "TrackRun", "detect_candidates", "flow_gt_at",
-           "flow_jump", "run_flow_pair", "run_homography_pair", "run_tracks", "pad_to"]
+           "flow_jump", "run_flow_pair", "run_homography_pair", "run_stereo_pair", "run_tracks", "pad_to",
+           "stereo_margin"]
 
 #: Largest offset (px, per axis) by which a detected point is moved before tracking (the paper's
 #: "points near Harris corners and SIFT keypoints").
@@ -229,6 +234,54 @@ def run_flow_pair(sample: FlowSample, methods: Dict[str, Method], n: int,
     p0 = cand[idx]
     run = PairRun(p0, p0.astype(np.float64) + uv[idx], jump=flow_jump(sample.flow, sample.valid, p0))
     return _run_methods(run, g1, g2, methods)
+
+
+def stereo_margin(left: np.ndarray, right: np.ndarray) -> float:
+    """The largest disparity of a rectified pair, as the protocol bounds it: the 99th percentile of the
+    disparities ``x_left - x_right > 0`` of SIFT matches (Lowe's ratio 0.75) within 2 px of their row, or
+    0 with fewer than 20 such matches. A left point nearer than this to the left border may have its
+    match beyond the right image's border, so the protocol takes none there (the margin comes from SIFT,
+    which is none of the compared methods).
+
+    Parameters
+    ----------
+    left, right : numpy.ndarray
+        ``(H, W)`` uint8 gray.
+
+    Returns
+    -------
+    float
+        px, 0 or more.
+    """
+    sift = cv2.SIFT_create(nfeatures=4000)
+    k1, d1 = sift.detectAndCompute(left, None)
+    k2, d2 = sift.detectAndCompute(right, None)
+    if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
+        return 0.0
+    matches = [m for m in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
+               if len(m) == 2 and m[0].distance < 0.75 * m[1].distance]
+    p1 = np.array([k1[m[0].queryIdx].pt for m in matches], np.float64).reshape(-1, 2)
+    p2 = np.array([k2[m[0].trainIdx].pt for m in matches], np.float64).reshape(-1, 2)
+    d = p1[:, 0] - p2[:, 0]
+    d = d[(np.abs(p2[:, 1] - p1[:, 1]) <= 2.0) & (d > 0)]
+    return float(np.percentile(d, 99)) if len(d) >= 20 else 0.0
+
+
+def run_stereo_pair(left: np.ndarray, right: np.ndarray, methods: Dict[str, Method], n: int,
+                    rng: np.random.Generator) -> PairRun:
+    """Rectified-stereo protocol on one pair (see the module docstring): points of the left image
+    (:func:`detect_candidates`, moved by up to :data:`POINT_OFFSET` px) at least :func:`stereo_margin`
+    px from its left border, tracked into the right image; returns a :class:`PairRun` whose ``gt`` is
+    the points themselves (the truth is unknown: only its row, the point's own, and that it lies to the
+    left; see :func:`~compare.metrics.epipolar_error`)."""
+    g1, g2 = to_gray(left), to_gray(right)
+    margin = stereo_margin(g1, g2)
+    support = np.zeros(g1.shape, bool)
+    support[:, min(g1.shape[1], int(np.ceil(margin + POINT_OFFSET))):] = True
+    cand = _moved(detect_candidates(g1, n, support), g1.shape, rng)
+    cand = cand[cand[:, 0] >= margin]
+    p0 = cand[_choose(n, len(cand), rng)]
+    return _run_methods(PairRun(p0, p0.astype(np.float64)), g1, g2, methods)
 
 
 def run_homography_pair(sample: HomographySample, methods: Dict[str, Method], n: int,

@@ -136,6 +136,17 @@ def _track_table(sub: Dict[str, Dict]) -> List[str]:
     return lines
 
 
+def _stereo_table(sub: Dict[str, Dict]) -> List[str]:
+    head = (["method"] + [f"{k} px" for k in FLOW_THRESHOLDS]
+            + ["disparity > 0", "kept", "1 px (kept)", "median px", "ms/call", "points"])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m, v in sub.items():
+        lines.append("| " + " | ".join([m] + [_pct(v[f"epi{k}"]) for k in FLOW_THRESHOLDS] + [
+            _pct(v["disparity_positive"]), _pct(v["kept"]), _pct(v["epi1_kept"]), _px(v["median_epi"]),
+            _ms(v["seconds"]), str(v["n_points"])]) + " |")
+    return lines
+
+
 def markdown_tables(results: Sequence[DatasetResult], paper: bool = True) -> str:
     """All result tables as markdown (accuracies and shares in %, errors in px, time in ms per call).
 
@@ -164,6 +175,9 @@ def markdown_tables(results: Sequence[DatasetResult], paper: bool = True) -> str
                 if subset == "homography" and paper:
                     out += ["", "\\* inlier share at the paper's own threshold (da Vinci data, not this data)."]
                 out.append("")
+            elif r.kind == "stereo":
+                out += ["### rectified stereo, left to right: on the epipolar line within k px, at a positive "
+                        "disparity", ""] + _stereo_table(sub) + [""]
             elif subset == "all" or subset.startswith(("motion<=", "jump>")):
                 n = next(iter(sub.values()))["n_points"]
                 out += [f"### {subset} ({n} points)", ""]
@@ -202,7 +216,7 @@ def plot_accuracy(result: DatasetResult, path: Path | str, max_px: float = 10.0)
         for (m, v), mk in zip(PAPER_KITTI.items(), ("o", "s")):
             ax.plot([1, 2, 3], [100 * v["acc1"], 100 * v["acc2"], 100 * v["acc3"]], mk, mfc="none",
                     color="k", label=m + ", real KITTI 2015")
-    what = "back-projection error" if result.kind == "mis" else "end-point error"
+    what = {"mis": "back-projection error", "stereo": "epipolar error"}.get(result.kind, "end-point error")
     ax.set_xlabel(f"threshold (px), {what}")
     ax.set_ylabel("points within threshold (%)")
     ax.set_title(f"{result.name}: accuracy against threshold")
@@ -220,7 +234,8 @@ def plot_seconds(results: Sequence[DatasetResult], path: Path | str) -> bool:
     Returns False when no timing is available."""
     data = {}
     for r in results:
-        main = r.metrics.get("all") or r.metrics.get("homography") or r.metrics.get("tracks") or {}
+        main = (r.metrics.get("all") or r.metrics.get("homography") or r.metrics.get("tracks")
+                or r.metrics.get("epipolar") or {})
         for m, v in main.items():
             if v.get("seconds") is not None and math.isfinite(v["seconds"]):
                 data.setdefault(m, {})[r.name] = 1000 * v["seconds"]
@@ -259,8 +274,9 @@ def plot_seconds(results: Sequence[DatasetResult], path: Path | str) -> bool:
 
 def draw_qualitative(q: Qualitative, path: Path | str, correct_px: float = CORRECT_PX) -> bool:
     """The paper's qualitative figure: one panel per method, a line from each point's old position
-    to the position the method returned, green when within ``correct_px`` of the truth, red when
-    not. Returns False when there is nothing to draw."""
+    to the position the method returned, green when within ``correct_px`` of the truth (or, where
+    ``q.errors`` holds them, with an error of at most ``correct_px``), red when not. Returns False when
+    there is nothing to draw."""
     if not q.pred:
         return False
     panels = []
@@ -268,7 +284,7 @@ def draw_qualitative(q: Qualitative, path: Path | str, correct_px: float = CORRE
     scale = max(1.0, 900.0 / q.image.shape[1])
     for m, pred in q.pred.items():
         img = cv2.resize(base, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR) if scale > 1 else base.copy()
-        err = np.linalg.norm(pred.astype(np.float64) - q.gt, axis=1)
+        err = np.linalg.norm(pred.astype(np.float64) - q.gt, axis=1) if q.errors is None else q.errors[m]
         ok = np.isfinite(err) & (err <= correct_px)
         for a, b, good in zip(q.p0, pred, ok):
             if not np.isfinite(b).all():
@@ -277,7 +293,7 @@ def draw_qualitative(q: Qualitative, path: Path | str, correct_px: float = CORRE
             pb = tuple(int(round(float(np.clip(v, -1e4, 1e4)) * scale)) for v in b)
             cv2.line(img, pa, pb, (0, 200, 0) if good else (0, 0, 255), 1, cv2.LINE_AA)
             cv2.circle(img, pb, 1, (0, 200, 0) if good else (0, 0, 255), -1)
-        label = f"{m}: {100 * ok.mean():.1f}% within {correct_px:g} px ({len(ok)} pts) - {q.name}"
+        label = f"{m}: {100 * ok.mean():.1f}% within {correct_px:g} px {q.what} ({len(ok)} pts) - {q.name}"
         cv2.rectangle(img, (0, 0), (min(img.shape[1], 9 * len(label) + 10), 22), (0, 0, 0), -1)
         cv2.putText(img, label, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
         panels.append(img)
@@ -341,7 +357,11 @@ def write_outputs(results: Sequence[DatasetResult], run_info: Dict, out: Path | 
            "one pair). MIS: back-projection error = distance between a point and its tracked position mapped back "
            "through the ground-truth homography; mean ± std over the kept points, inliers over all points. MIS tracks: "
            "annotated tracks started at their first visible frame and tracked frame to frame; accuracy over the "
-           "visible annotated frames, survival = share of tracks never marked lost.",
+           "visible annotated frames, survival = share of tracks never marked lost. Rectified stereo pairs (real "
+           "data without tracks): points of the left image tracked into the right one; a point is on the epipolar "
+           "line within k px when its returned row is within k px of its own and it moved left (disparity > 0): a "
+           "necessary condition only, blind to an error along the row; points nearer the left border than the "
+           "pair's largest disparity (the 99th percentile of SIFT matches') are not drawn.",
            "",
            "Rows in *italics* are the paper's published numbers (Parchami & Sayed), measured on the real KITTI 2015 "
            "training set (about 30K points) and on da Vinci sequences - not on this run's data.",

@@ -139,10 +139,10 @@ class Dataset:
         Key in ``results.json`` (``"kitti2015_occ"``, ``"sintel_final"``, ...).
     kind : str
         ``"flow"`` (items are :class:`FlowPair`), ``"homography"`` (:class:`HomographyPair`) or
-        ``"mis"`` (:class:`MisSequence`).
+        ``"mis"`` (:class:`MisSequence`) or ``"stereo"`` (:class:`~compare.datasets.stereo.StereoPair`).
     family : str
         Which benchmark it follows (``"kitti"``, ``"sintel"``, ``"chairs"``, ``"hpatches"``,
-        ``"mis"``): selects the paper's numbers shown beside it.
+        ``"mis"``, ``"stereo"``): selects the paper's numbers shown beside it.
     root : pathlib.Path
         The folder it was read from.
     items : list

@@ -1,0 +1,138 @@
+"""The rectified-stereo protocol (``--stereo``): reader, margin, metrics and a run, on a pair written by the test."""
+import json
+import logging
+
+import cv2
+import numpy as np
+import pytest
+
+from compare.__main__ import main
+from compare.diff import main as diff_main
+from compare.benchmark import evaluate, load_methods
+from compare.datasets import DatasetError, read_stereo
+from compare.metrics import epipolar_error, stereo_summary
+from compare.protocols import run_stereo_pair, stereo_margin
+from .helpers import SHARED_DATA, shifted, textured
+
+DISPARITY = 20.0
+
+
+def _write_pair(root, name="0000", disparity=DISPARITY, size=(192, 256), seed=0, suffix=".png"):
+    """A rectified pair: the right view is the left one moved left by ``disparity`` px (a fronto-parallel plane)."""
+    left = textured(seed, *size)
+    for side, img in (("left", left), ("right", shifted(left, -disparity, 0.0))):
+        (root / side).mkdir(parents=True, exist_ok=True)
+        assert cv2.imwrite(str(root / side / f"{name}{suffix}"), img)
+    return left
+
+
+def test_epipolar_error_is_the_row_offset_at_a_positive_disparity():
+    p = np.array([[50.0, 10.0]] * 6)
+    q = np.array([[30.0, 10.0], [30.0, 12.5], [49.9, 9.0], [50.0, 10.0], [60.0, 10.0], [np.nan, 10.0]])
+    e = epipolar_error(p, q)
+    assert e.tolist() == [0.0, 2.5, 1.0, np.inf, np.inf, np.inf]  # staying put or moving right is wrong
+    s = stereo_summary(e, np.array([1, 1, 0, 1, 1, 0], bool), [0.5, 1.5])
+    assert s["epi1"] == pytest.approx(2 / 6) and s["epi3"] == pytest.approx(3 / 6)
+    assert s["disparity_positive"] == pytest.approx(3 / 6) and s["kept"] == pytest.approx(4 / 6)
+    assert s["epi1_kept"] == pytest.approx(1 / 4) and s["seconds"] == 1.0 and s["n_points"] == 6
+    assert s["median_epi"] == np.inf  # half the points have no finite error
+    with pytest.raises(ValueError, match="differ"):
+        epipolar_error(p, q[:2])
+
+
+def test_read_stereo_pairs_names_and_problems(tmp_path, caplog):
+    _write_pair(tmp_path, "0001")
+    _write_pair(tmp_path, "0000", suffix=".jpg")
+    cv2.imwrite(str(tmp_path / "left" / "0002.png"), textured(3))  # no right view
+    (tmp_path / "left" / "notes.txt").write_text("not an image")
+    with caplog.at_level(logging.WARNING, logger="compare"):
+        ds = read_stereo(tmp_path)
+    assert (ds.name, ds.kind, ds.family) == ("stereo", "stereo", "stereo")
+    assert [p.name for p in ds.items] == ["0000", "0001"]
+    assert "0002" in caplog.text and "without the other view" in caplog.text
+    left, right = ds.items[1].load()
+    assert left.shape == right.shape == (192, 256, 3) and left.dtype == np.uint8
+    cv2.imwrite(str(tmp_path / "right" / "0001.png"), textured(1, 100, 100))
+    with pytest.raises(DatasetError, match="0001.png: size 100x100 differs"):
+        ds.items[1].load()
+    (tmp_path / "one" / "left").mkdir(parents=True)
+    with pytest.raises(DatasetError, match="no right/ folder"):
+        read_stereo(tmp_path / "one")
+    (tmp_path / "empty" / "left").mkdir(parents=True)
+    (tmp_path / "empty" / "right").mkdir()
+    with pytest.raises(DatasetError, match="no image name in both"):
+        read_stereo(tmp_path / "empty")
+
+
+def test_margin_and_points_keep_clear_of_the_left_border(tmp_path):
+    left = _write_pair(tmp_path, disparity=DISPARITY)
+    right = shifted(left, -DISPARITY, 0.0)
+    g1, g2 = (cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (left, right))
+    assert DISPARITY - 1 <= stereo_margin(g1, g2) <= DISPARITY + 1
+    assert stereo_margin(np.zeros_like(g1), np.zeros_like(g2)) == 0.0  # no matches: no margin
+    seen = {}
+
+    def truth(prev, next, pts):  # the true match, and a record of what the method got
+        seen["pts"] = pts.copy()
+        return pts - np.float32([DISPARITY, 0.0]), np.ones(len(pts), bool), 0.0
+
+    def still(prev, next, pts):  # stays put: on its row, at disparity 0
+        return pts.copy(), np.ones(len(pts), bool), 0.0
+
+    before = left.copy()
+    run = run_stereo_pair(left, right, {"truth": truth, "still": still}, 300, np.random.default_rng(0))
+    np.testing.assert_array_equal(left, before)
+    assert 50 < len(run.p0) <= 300 and run.p0[:, 0].min() >= DISPARITY - 1
+    np.testing.assert_array_equal(seen["pts"].reshape(-1, 2), run.p0)
+    assert (epipolar_error(run.p0, run.pred["truth"]) == 0).all()
+    assert np.isinf(epipolar_error(run.p0, run.pred["still"])).all()
+
+
+def test_evaluate_and_the_command_report_the_stereo_set(tmp_path, capsys):
+    root = tmp_path / "pairs"
+    for i in range(2):
+        _write_pair(root, f"{i:04d}", seed=i)
+    methods, unavailable = load_methods(["klt", "dis"])
+    assert not unavailable
+    (res,), failed = evaluate([read_stereo(root)], methods, points=200, progress=False)
+    assert not failed and res.n_items == 2 and set(res.metrics) == {"epipolar"}
+    m = res.metrics["epipolar"]
+    assert m["dis"]["epi1"] > 0.8 and m["klt"]["epi1"] > 0.8  # a 20 px shift of a smooth texture: both find most
+    assert set(res.errors) == {"klt", "dis"}
+    out = tmp_path / "out"
+    assert main(["--stereo", str(root), "--methods", "klt,dis", "--points", "200", "--out", str(out),
+                 "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "rectified stereo, left to right" in printed and "| dis |" in printed
+    results = json.loads((out / "results.json").read_text())
+    assert results["stereo"]["epipolar"]["dis"]["n_points"] == m["dis"]["n_points"]
+    run = json.loads((out / "run.json").read_text())
+    assert run["datasets"] == [{"name": "stereo", "root": str(root), "items": 2}]
+    assert (out / "accuracy_stereo.png").is_file() or "no plots" in (out / "report.md").read_text()
+    figure = cv2.imread(str(out / "qualitative_stereo.png"))  # a panel per method, lines green where right
+    assert figure.shape[1] >= 256 and figure.shape[0] / figure.shape[1] == pytest.approx(2 * 192 / 256, rel=0.01)
+    ok = res.qualitative.errors["dis"] <= 3
+    assert 0 < ok.mean() < 1 and res.qualitative.what == "of the epipolar line"
+    assert diff_main([str(out), str(out)]) == 0  # compare.diff reads the stereo figures
+    table = capsys.readouterr().out
+    assert "stereo row 1 px / row 3 px / kept" in table and "+0.0 / +0.0 / +0.0" in table
+
+
+def test_a_bad_stereo_root_is_reported_and_the_run_goes_on(tmp_path, capsys):
+    root = tmp_path / "pairs"
+    _write_pair(root)
+    assert main(["--stereo", str(tmp_path / "missing"), "--stereo", str(root), "--methods", "dis", "--points",
+                 "50", "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "--stereo" in err and "missing" in err and "no left/ folder" in err
+
+
+@pytest.mark.skipif(not (SHARED_DATA / "surgical" / "surgt_labelling_stereo_sample").is_dir(),
+                    reason="../shared/data/surgical/surgt_labelling_stereo_sample absent")
+def test_reads_the_shared_surgical_stereo_pairs():
+    ds = read_stereo(SHARED_DATA / "surgical" / "surgt_labelling_stereo_sample")
+    assert [p.name for p in ds.items] == [f"{i:04d}" for i in range(10)]
+    left, right = ds.items[0].load()
+    assert left.shape == (1024, 1280, 3)
+    margin = stereo_margin(*(cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (left, right)))
+    assert 80 < margin < 100  # PROVENANCE.md: disparities of about 72 to 91 px
