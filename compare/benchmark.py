@@ -14,7 +14,8 @@ from .datasets.io import DatasetError
 from .methods import METHOD_NAMES, MethodUnavailable, get_method, to_gray
 from .metrics import (backprojection_error, endpoint_error, epipolar_error, flow_summary, mis_summary, stereo_summary,
                       track_summary)
-from .protocols import MOTION_JUMP, run_flow_pair, run_homography_pair, run_stereo_pair, run_tracks
+from .protocols import (MOTION_JUMP, STEREO_MIN_MATCHES, run_flow_pair, run_homography_pair, run_stereo_pair,
+                        run_tracks, stereo_margin)
 
 __all__ = ["DatasetResult", "Qualitative", "load_methods", "evaluate", "pair_rng"]
 
@@ -247,12 +248,20 @@ def _stereo(ds: Dataset, methods, n, seed, failed, bar) -> DatasetResult:
             _log.warning("%s; pair skipped", e)
             bar.update(1)
             continue
+        margin = stereo_margin(to_gray(left), to_gray(right))
+        if margin is None:
+            _log.warning("%s %s: fewer than %d SIFT matches on their rows, so its disparities (and where a point's "
+                         "match lies inside the right image) are unknown; pair skipped", ds.name, item.name,
+                         STEREO_MIN_MATCHES)
+            bar.update(1)
+            continue
         active = {k: v for k, v in methods.items() if k not in failed}
-        run = run_stereo_pair(left, right, active, n, pair_rng(seed, ds.name, item.name))
+        run = run_stereo_pair(left, right, active, n, pair_rng(seed, ds.name, item.name), margin)
         _note_failures(run.failed, failed, ds.name, item.name)
         bar.update(1)
         if len(run.p0) == 0:
-            _log.warning("%s %s: no point far enough from the left border; pair skipped", ds.name, item.name)
+            _log.warning("%s %s: no corner or keypoint at least %.1f px (its largest disparity) from the left border; "
+                         "pair skipped", ds.name, item.name, margin)
             continue
         res.n_items += 1
         errors = {m: epipolar_error(run.p0, run.pred[m]) for m in run.pred}

@@ -276,7 +276,8 @@ def stereo_summary(err: np.ndarray, status: np.ndarray, seconds: Sequence[float]
         ``epi1, epi2, epi3, epi5``: share of all points on the epipolar line within k px, at a positive
         disparity (:func:`accuracy` of ``err``; a lost point counts with the position returned);
         ``kept``; ``epi1_kept`` (:func:`accuracy_kept` at 1 px); ``disparity_positive``: share at a positive
-        disparity; ``median_epi``: :func:`median_error` of ``err`` (``inf`` counted as such);
+        disparity; ``median_epi``: :func:`median_error` of ``err`` (``inf`` counted as such: ``inf``
+        where at least half the points are not at a positive disparity, null in ``results.json``);
         ``seconds`` (mean per call); ``n_points``.
     """
     err, status = np.asarray(err, np.float64), np.asarray(status, bool)

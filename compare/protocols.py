@@ -26,7 +26,8 @@ from .datasets.base import FlowSample, HomographySample, Tracks
 from .metrics import apply_homography
 from .methods import to_gray
 
-__all__ = ["MOTION_JUMP", "JUMP_RADIUS", "POINT_OFFSET", "PairRun", "TrackRun", "detect_candidates", "flow_gt_at",
+__all__ = ["MOTION_JUMP", "JUMP_RADIUS", "POINT_OFFSET", "STEREO_MIN_MATCHES",
+           "PairRun", "TrackRun", "detect_candidates", "flow_gt_at",
            "flow_jump", "run_flow_pair", "run_homography_pair", "run_stereo_pair", "run_tracks", "pad_to",
            "stereo_margin"]
 
@@ -39,6 +40,10 @@ POINT_OFFSET = 2.0
 #: field) spans more than this (px, larger coordinate of max - min).
 MOTION_JUMP = 10.0
 JUMP_RADIUS = 9
+
+#: A rectified pair is evaluated where at least this many SIFT matches bound its disparities
+#: (:func:`stereo_margin`).
+STEREO_MIN_MATCHES = 20
 _FAR = np.float32(1e30)  # stands for no value in the max / min filters of flow_jump
 
 Method = Callable[[np.ndarray, np.ndarray, np.ndarray], Tuple[np.ndarray, np.ndarray, float]]
@@ -236,12 +241,12 @@ def run_flow_pair(sample: FlowSample, methods: Dict[str, Method], n: int,
     return _run_methods(run, g1, g2, methods)
 
 
-def stereo_margin(left: np.ndarray, right: np.ndarray) -> float:
+def stereo_margin(left: np.ndarray, right: np.ndarray) -> Optional[float]:
     """The largest disparity of a rectified pair, as the protocol bounds it: the 99th percentile of the
-    disparities ``x_left - x_right > 0`` of SIFT matches (Lowe's ratio 0.75) within 2 px of their row, or
-    0 with fewer than 20 such matches. A left point nearer than this to the left border may have its
-    match beyond the right image's border, so the protocol takes none there (the margin comes from SIFT,
-    which is none of the compared methods).
+    disparities ``x_left - x_right > 0`` of SIFT matches (Lowe's ratio 0.75) within 2 px of their row;
+    None with fewer than :data:`STEREO_MIN_MATCHES` such matches (the pair is then not evaluated). A left
+    point nearer than this to the left border may have its match beyond the right image's border, so
+    the protocol draws none there (the margin comes from SIFT, which is none of the compared methods).
 
     Parameters
     ----------
@@ -250,32 +255,31 @@ def stereo_margin(left: np.ndarray, right: np.ndarray) -> float:
 
     Returns
     -------
-    float
-        px, 0 or more.
+    float or None
+        px, more than 0.
     """
     sift = cv2.SIFT_create(nfeatures=4000)
     k1, d1 = sift.detectAndCompute(left, None)
     k2, d2 = sift.detectAndCompute(right, None)
     if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
-        return 0.0
+        return None
     matches = [m for m in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
                if len(m) == 2 and m[0].distance < 0.75 * m[1].distance]
     p1 = np.array([k1[m[0].queryIdx].pt for m in matches], np.float64).reshape(-1, 2)
     p2 = np.array([k2[m[0].trainIdx].pt for m in matches], np.float64).reshape(-1, 2)
     d = p1[:, 0] - p2[:, 0]
     d = d[(np.abs(p2[:, 1] - p1[:, 1]) <= 2.0) & (d > 0)]
-    return float(np.percentile(d, 99)) if len(d) >= 20 else 0.0
+    return float(np.percentile(d, 99)) if len(d) >= STEREO_MIN_MATCHES else None
 
 
 def run_stereo_pair(left: np.ndarray, right: np.ndarray, methods: Dict[str, Method], n: int,
-                    rng: np.random.Generator) -> PairRun:
+                    rng: np.random.Generator, margin: float) -> PairRun:
     """Rectified-stereo protocol on one pair (see the module docstring): points of the left image
-    (:func:`detect_candidates`, moved by up to :data:`POINT_OFFSET` px) at least :func:`stereo_margin`
-    px from its left border, tracked into the right image; returns a :class:`PairRun` whose ``gt`` is
-    the points themselves (the truth is unknown: only its row, the point's own, and that it lies to the
-    left; see :func:`~compare.metrics.epipolar_error`)."""
+    (:func:`detect_candidates`, moved by up to :data:`POINT_OFFSET` px) at least ``margin`` px (its
+    :func:`stereo_margin`) from its left border, tracked into the right image; returns a
+    :class:`PairRun` whose ``gt`` is the points themselves (the truth is unknown: only its row, the
+    point's own, and that it lies to the left; see :func:`~compare.metrics.epipolar_error`)."""
     g1, g2 = to_gray(left), to_gray(right)
-    margin = stereo_margin(g1, g2)
     support = np.zeros(g1.shape, bool)
     support[:, min(g1.shape[1], int(np.ceil(margin + POINT_OFFSET))):] = True
     cand = _moved(detect_candidates(g1, n, support), g1.shape, rng)

@@ -136,13 +136,19 @@ def _track_table(sub: Dict[str, Dict]) -> List[str]:
     return lines
 
 
+def _median_epi(v) -> str:
+    """The median epipolar error: ``inf`` where at least half the points moved right or stayed (results.json holds
+    null, as for no value)."""
+    return "inf" if isinstance(v, float) and v == math.inf else _px(v)
+
+
 def _stereo_table(sub: Dict[str, Dict]) -> List[str]:
     head = (["method"] + [f"{k} px" for k in FLOW_THRESHOLDS]
             + ["disparity > 0", "kept", "1 px (kept)", "median px", "ms/call", "points"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m, v in sub.items():
         lines.append("| " + " | ".join([m] + [_pct(v[f"epi{k}"]) for k in FLOW_THRESHOLDS] + [
-            _pct(v["disparity_positive"]), _pct(v["kept"]), _pct(v["epi1_kept"]), _px(v["median_epi"]),
+            _pct(v["disparity_positive"]), _pct(v["kept"]), _pct(v["epi1_kept"]), _median_epi(v["median_epi"]),
             _ms(v["seconds"]), str(v["n_points"])]) + " |")
     return lines
 

@@ -177,7 +177,8 @@ def _points_mat(pts: np.ndarray) -> tuple[int, int, int]:
 # uint64 before 5) it would have to cast, which it refuses for an output buffer
 _CV5 = int(cv2.__version__.split(".")[0]) >= 5
 _CV_DEPTHS = {"u1", "i1", "u2", "i2", "i4", "f2", "f4", "f8"} | ({"b1", "u4", "u8"} if _CV5 else set())
-_CV_CN_MAX = 512
+_CV_CN_MAX = 128 if _CV5 else 512  # the most channels a Mat takes (CV_CN_MAX): a longer last axis of a 3-D
+# array is no Mat's channels, which OpenCV 5's binding refuses and OpenCV 4's wraps as a 3-D Mat (never kept)
 
 
 def _buffer_mat(name: str, buf: np.ndarray) -> tuple | None:
@@ -204,6 +205,9 @@ def _buffer_mat(name: str, buf: np.ndarray) -> tuple | None:
         (i == nd - 1 and sizes[i] > 1 and strides[i] != elem) or (i < nd - 1 and sizes[i] > 1
                                                                    and strides[i] < strides[i + 1])
         for i in range(nd))
+    if nd == 3 and (sizes[2] == 0 or (_CV5 and sizes[2] > _CV_CN_MAX)):
+        raise InputError(f"{name}: expected an output buffer cv2 can wrap (a 3-D array's last axis is its channels, "
+                         f"1 to {_CV_CN_MAX}), {got}")
     channels = 1
     if nd == 3 and 1 <= sizes[2] <= _CV_CN_MAX:  # the last axis of a 3-D array is the channels
         channels = sizes[2]
@@ -211,7 +215,7 @@ def _buffer_mat(name: str, buf: np.ndarray) -> tuple | None:
         sizes, strides, elem, nd = sizes[:2], strides[:2], elem * channels, 2
     if bad:
         why = "another byte order" if not dt.isnative else "int64, which it would have to cast" if cast else \
-            "strides it cannot describe"
+            "strides it cannot describe" if buf.size else "an empty array of these strides (numpy gives 0 ones)"
         raise InputError(f"{name}: expected an output buffer cv2 can write in place (native byte order, the "
                          f"last axis and each row's channels packed, axes in C order); cv2 refuses {why}, {got}")
     if nd == 1:
@@ -327,8 +331,9 @@ def calcOpticalFlowDeep(prevImg, nextImg, prevPts, nextPts=None, status=None, er
         Any of the three that cv2's binding refuses is an ``InputError`` before anything runs (also with
         empty ``prevPts``), as cv2 raises ``cv2.error``: read-only, a dtype it does not wrap (int64,
         complex, object; bool, uint32 and uint64 too under OpenCV 4), another byte order (OpenCV 5
-        refuses it; 4.14 writes native bytes into it), or strides it cannot describe (the last axis not
-        packed, axes out of C order, or channels not packed); anything but None or an array too.
+        refuses it; 4.14 writes native bytes into it), strides it cannot describe (the last axis not
+        packed, axes out of C order, or channels not packed), or a 3-D shape whose last axis, the channels,
+        is 0 or over a Mat's most (128 under OpenCV 5); anything but None or an array too.
     winSize : (int, int)
         Both sides in [3, 1024]. Window of the final Lucas-Kanade refinement (seeded by the deep
         estimate, kept only where it moves the point at most 24 px and tracks back to within 0.75 px

@@ -111,12 +111,25 @@ def test_a_points_buffer_is_written_where_cv2_writes_it(pair, pts_shape, buffer_
     assert results[1] == results[0]
 
 
+@pytest.mark.parametrize("name", ["nextPts", "status", "err"])
+@pytest.mark.parametrize("channels", [0, 1, 2, 128, 129, 512, 513])
+def test_buffers_of_no_or_too_many_channels_are_refused_where_cv2_refuses_them(pair, name, channels):
+    # (a 3-D buffer's last axis of 0, or over OpenCV 5's 128 channels, was left alone: cv2 refuses it)
+    prev, nxt = pair
+    pts = np.float32([[60, 60]]).reshape(1, 1, 2)
+    buffers = {"nextPts": None, "status": None, "err": None}
+    buffers[name] = np.zeros((1, 1, channels), np.uint8 if name == "status" else np.float32)
+    results = [_outcome(flow, prev, nxt, pts, tuple(buffers.values())) for flow in
+               (cv2.calcOpticalFlowPyrLK, calcOpticalFlowDeep)]
+    assert results[1] == results[0]
+
+
 @pytest.mark.parametrize("initial", [False, True])
 @pytest.mark.parametrize("buffer_shape", [None, (1, 2), (1, 1, 2), (1, 2, 1), (2, 1), (1, 1, 1, 2)])
 @pytest.mark.parametrize("pts_shape", [(1, 2), (1, 1, 2), (1, 2, 1)])
 def test_a_single_points_buffer_is_written_where_cv2_writes_it(pair, pts_shape, buffer_shape, initial):
     if buffer_shape is None and initial:
-        return
+        pytest.skip("no guesses: an error, tested elsewhere")
     prev, nxt = pair
     pt = np.float32([[60, 60]])
     results = []

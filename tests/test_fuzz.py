@@ -261,9 +261,10 @@ def test_calc_optical_flow_deep_valid_input(pair, data, win, level, crit, flags,
     size = pair[0].shape
     pts = data.draw(point_arrays(size=size, valid=True))
     n = np.size(pts) // 2
-    # (the guesses are also the output buffer: cv2 takes them writable, in native byte order, as a copy gives)
+    # (the guesses are also the output buffer: cv2 takes them writable, in native byte order, as a copy gives;
+    # of no points, none: cv2 refuses an empty array of numpy's 0 strides as a buffer)
     guess = data.draw(point_arrays(n=n, size=size, valid=True)).reshape(np.shape(pts)).astype(np.float32) \
-        if flags & INIT else None
+        if flags & INIT and n else None
     out = _run_flow(*pair, pts, guess, win, level, crit, flags, min_eig, buffers)
     assert out is not None
     _check_flow(out, pair[0], pts, flags, guess)

@@ -3,7 +3,8 @@
 Layout::
 
     ROOT/left/NAME.png     (or .jpg, .jpeg, .ppm, .bmp, .tif, .tiff)
-    ROOT/right/NAME.png    the same NAME: the right view of the same instant
+    ROOT/right/NAME.png    the same NAME (the file name without its extension): the right view of the
+                           same instant
 
 The pairs must be rectified (horizontal epipolar lines: a point of the left image is seen in the right
 image on the same row, at a disparity ``x_left - x_right > 0``, as ``cv2.stereoRectify`` makes them with
@@ -46,7 +47,17 @@ class StereoPair:
 
 
 def _images(folder: Path) -> dict:
-    return {p.stem: p for p in sorted(folder.iterdir()) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES}
+    """``{stem: path}`` of the images in ``folder``; of two with one stem (``0000.png``, ``0000.jpg``) the first
+    in name order, with a warning."""
+    out = {}
+    for p in sorted(folder.iterdir()):
+        if not (p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES):
+            continue
+        if p.stem in out:
+            _log.warning("%s: %s and %s have one name; %s is used", folder, out[p.stem].name, p.name, out[p.stem].name)
+            continue
+        out[p.stem] = p
+    return out
 
 
 def read_stereo(root: Path | str, name: Optional[str] = None) -> Dataset:

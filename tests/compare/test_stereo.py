@@ -69,7 +69,7 @@ def test_margin_and_points_keep_clear_of_the_left_border(tmp_path):
     right = shifted(left, -DISPARITY, 0.0)
     g1, g2 = (cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (left, right))
     assert DISPARITY - 1 <= stereo_margin(g1, g2) <= DISPARITY + 1
-    assert stereo_margin(np.zeros_like(g1), np.zeros_like(g2)) == 0.0  # no matches: no margin
+    assert stereo_margin(np.zeros_like(g1), np.zeros_like(g2)) is None  # no matches: no margin
     seen = {}
 
     def truth(prev, next, pts):  # the true match, and a record of what the method got
@@ -80,7 +80,8 @@ def test_margin_and_points_keep_clear_of_the_left_border(tmp_path):
         return pts.copy(), np.ones(len(pts), bool), 0.0
 
     before = left.copy()
-    run = run_stereo_pair(left, right, {"truth": truth, "still": still}, 300, np.random.default_rng(0))
+    run = run_stereo_pair(left, right, {"truth": truth, "still": still}, 300, np.random.default_rng(0),
+                          stereo_margin(g1, g2))
     np.testing.assert_array_equal(left, before)
     assert 50 < len(run.p0) <= 300 and run.p0[:, 0].min() >= DISPARITY - 1
     np.testing.assert_array_equal(seen["pts"].reshape(-1, 2), run.p0)
@@ -111,11 +112,45 @@ def test_evaluate_and_the_command_report_the_stereo_set(tmp_path, capsys):
     assert (out / "accuracy_stereo.png").is_file() or "no plots" in (out / "report.md").read_text()
     figure = cv2.imread(str(out / "qualitative_stereo.png"))  # a panel per method, lines green where right
     assert figure.shape[1] >= 256 and figure.shape[0] / figure.shape[1] == pytest.approx(2 * 192 / 256, rel=0.01)
-    ok = res.qualitative.errors["dis"] <= 3
-    assert 0 < ok.mean() < 1 and res.qualitative.what == "of the epipolar line"
+    q = res.qualitative
+    np.testing.assert_array_equal(q.errors["dis"], epipolar_error(q.p0, q.pred["dis"]))
+    assert q.what == "of the epipolar line"
     assert diff_main([str(out), str(out)]) == 0  # compare.diff reads the stereo figures
     table = capsys.readouterr().out
     assert "stereo row 1 px / row 3 px / kept" in table and "+0.0 / +0.0 / +0.0" in table
+
+
+def test_pairs_without_a_known_margin_or_points_beyond_it_are_skipped_with_a_warning(tmp_path, caplog):
+    # (with too few SIFT matches the margin was 0, and points were drawn where their match lies outside the
+    # right image)
+    _write_pair(tmp_path / "small", disparity=10.0, size=(24, 32))  # too small for 20 SIFT matches
+    flat = tmp_path / "flat"
+    for side in ("left", "right"):
+        (flat / side).mkdir(parents=True)
+        cv2.imwrite(str(flat / side / "0000.png"), np.full((64, 64, 3), 128, np.uint8))
+    methods, _ = load_methods(["dis"])
+    with caplog.at_level(logging.WARNING, logger="compare"):
+        out, _ = evaluate([read_stereo(tmp_path / "small", "small"), read_stereo(flat, "flat")], methods, points=50,
+                          progress=False)
+    assert [r.n_items for r in out] == [0, 0]
+    assert caplog.text.count("fewer than 20 SIFT matches") == 2 and "pair skipped" in caplog.text
+    seen = []
+
+    def track(prev, next, pts):
+        seen.append(len(pts))
+        return pts, np.ones(len(pts), bool), 0.0
+
+    left = textured(0, 96, 128)
+    run = run_stereo_pair(left, shifted(left, -20, 0), {"m": track}, 50, np.random.default_rng(0), margin=200.0)
+    assert len(run.p0) == 0 and not seen  # nothing that far from the left border: nothing tracked
+
+
+def test_one_name_twice_in_a_folder_is_said(tmp_path, caplog):
+    _write_pair(tmp_path, "0000")
+    cv2.imwrite(str(tmp_path / "left" / "0000.jpg"), textured(5, 192, 256))
+    with caplog.at_level(logging.WARNING, logger="compare"):
+        ds = read_stereo(tmp_path)
+    assert ds.items[0].left.name == "0000.jpg" and "0000.jpg and 0000.png have one name" in caplog.text
 
 
 def test_a_bad_stereo_root_is_reported_and_the_run_goes_on(tmp_path, capsys):
