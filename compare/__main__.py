@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .benchmark import evaluate, load_methods
-from .datasets import (DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, read_stereo,
+from .datasets import (DatasetError, read_chairs, read_hpatches, read_kitti, read_mis, read_sintel, read_stereo_sets,
                        write_default)
 from .methods import (DEFAULT_METHODS, LK_PARAMS, METHOD_NAMES, PACKAGED_MODELS, MethodUnavailable,
                       options_json, parse_deep_options, set_deep_options, set_deep_weights)
@@ -73,8 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--hpatches", metavar="ROOT", action="append", default=[],
                    help="HPatches sequence folder or a folder of sequences")
     g.add_argument("--stereo", metavar="ROOT", action="append", default=[],
-                   help="rectified stereo pairs, left/NAME and right/NAME (real data without tracks, checked by "
-                        "their epipolar lines)")
+                   help="stereo pairs, rectified left/NAME and right/NAME and/or a side-by-side video with "
+                        "calibration.yaml (real data without tracks, checked by their epipolar lines)")
     p.add_argument("--methods", type=_methods_arg, default=list(DEFAULT_METHODS),
                    help=f"comma-separated, from {','.join(METHOD_NAMES)} (default: {','.join(DEFAULT_METHODS)})")
     p.add_argument("--weights", metavar="FILE", default=None,
@@ -120,7 +120,7 @@ def _read_all(args) -> list:
     datasets, taken = [], set()
     readers = [("kitti", lambda r: [read_kitti(r, args.kitti_gt)]), ("sintel", read_sintel),
                ("chairs", lambda r: [read_chairs(r)]), ("hpatches", lambda r: [read_hpatches(r)]),
-               ("mis", lambda r: [read_mis(r)]), ("stereo", lambda r: [read_stereo(r)])]
+               ("mis", lambda r: [read_mis(r)]), ("stereo", read_stereo_sets)]
     for key, reader in readers:
         for root in getattr(args, key):
             try:

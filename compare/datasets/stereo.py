@@ -1,15 +1,23 @@
-"""Rectified stereo pairs reader: real data without point tracks, checked by their epipolar geometry.
+"""Stereo pairs reader: real data without point tracks, checked by their epipolar geometry.
 
-Layout::
+Two layouts. Rectified image pairs::
 
     ROOT/left/NAME.png     (or .jpg, .jpeg, .ppm, .bmp, .tif, .tiff)
     ROOT/right/NAME.png    the same NAME (the file name without its extension): the right view of the
                            same instant
 
-The pairs must be rectified (horizontal epipolar lines: a point of the left image is seen in the right
+which must be rectified (horizontal epipolar lines: a point of the left image is seen in the right
 image on the same row, at a disparity ``x_left - x_right > 0``, as ``cv2.stereoRectify`` makes them with
-its default ``CALIB_ZERO_DISPARITY``). The SurgT / SCARED-style sample in ``../shared/data/surgical/
-surgt_labelling_stereo_sample`` has this layout.
+its default ``CALIB_ZERO_DISPARITY``); or a raw stereo video with its calibration::
+
+    ROOT/VIDEO.mp4         (or .avi, .mov, ...) side by side: the left camera's image in the left half
+    ROOT/calibration.yaml  (or .yml, .xml, .json) OpenCV FileStorage with M1, D1, M2, D2 (the cameras'
+                           matrices and distortion), R, T (the right camera's pose in the left's)
+
+whose frames are split and rectified here (``cv2.stereoRectify`` with ``CALIB_ZERO_DISPARITY`` and
+alpha 0, then ``cv2.remap``): every frame is one pair. The SurgT sample in
+``../shared/data/surgical/surgt_labelling_stereo_sample`` has both (rectified PNG pairs and another,
+raw clip with its calibration): :func:`read_stereo_sets` reads each.
 """
 from __future__ import annotations
 
@@ -17,10 +25,18 @@ import logging
 from pathlib import Path
 from typing import Optional
 
+import cv2
+import numpy as np
+
 from .base import Dataset
 from .io import DatasetError, read_image
+from .mis import VIDEO_SUFFIXES
 
-__all__ = ["read_stereo", "IMAGE_SUFFIXES", "StereoPair"]
+__all__ = ["read_stereo", "read_stereo_sets", "read_calibration", "IMAGE_SUFFIXES", "CALIBRATION_NAMES", "StereoPair",
+           "StereoVideoFrame"]
+
+#: Calibration file names of the video layout, tried in this order.
+CALIBRATION_NAMES = ("calibration.yaml", "calibration.yml", "calibration.xml", "calibration.json")
 
 _log = logging.getLogger("compare")
 
@@ -46,6 +62,137 @@ class StereoPair:
         return a, b
 
 
+class _StereoVideo:
+    """A side-by-side stereo video and its calibration: frames decoded in order (one kept at a time) and
+    rectified with maps made from the calibration at the first frame."""
+
+    def __init__(self, video: Path, calibration: dict) -> None:
+        self.video, self.calibration = video, calibration
+        self._cap, self._next, self._maps = None, 0, None
+
+    def count(self) -> int:
+        """The frames OpenCV decodes (their headers' counts are not trusted)."""
+        cap = cv2.VideoCapture(str(self.video))
+        if not cap.isOpened():
+            raise DatasetError(f"{self.video}: OpenCV cannot open the video")
+        n = 0
+        try:
+            while cap.grab():
+                n += 1
+        finally:
+            cap.release()
+        return n
+
+    def _rectify_maps(self, h: int, w: int):
+        c = self.calibration
+        try:
+            R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(c["M1"], c["D1"], c["M2"], c["D2"], (w, h), c["R"],
+                                                        c["T"].reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+        except cv2.error as e:
+            raise DatasetError(f"{self.video}: cv2.stereoRectify refuses its calibration "
+                               f"({str(e).strip().splitlines()[-1]})") from None
+        if abs(P2[1, 3]) > abs(P2[0, 3]):
+            raise DatasetError(f"{self.video}: the calibration's cameras lie one above the other; the protocol "
+                               "takes a horizontal pair")
+        if P2[0, 3] > 0:
+            raise DatasetError(f"{self.video}: by the calibration's T the left half is the right camera's; "
+                               "expected the left camera's image in the left half")
+        return [cv2.initUndistortRectifyMap(c[m], c[d], r, p, (w, h), cv2.CV_32FC1)
+                for m, d, r, p in (("M1", "D1", R1, P1), ("M2", "D2", R2, P2))]
+
+    def frame(self, i: int):
+        """Frame ``i`` rectified: ``(left, right)`` ``(H, W / 2, 3)`` uint8 BGR."""
+        if self._cap is None or i < self._next:
+            if self._cap is not None:
+                self._cap.release()
+            self._cap, self._next = cv2.VideoCapture(str(self.video)), 0
+            if not self._cap.isOpened():
+                raise DatasetError(f"{self.video}: OpenCV cannot open the video")
+        img = None
+        while self._next <= i:
+            ok, img = self._cap.read()
+            if not ok:
+                self._cap.release()
+                self._cap = None
+                raise DatasetError(f"{self.video}: frame {i} could not be decoded")
+            self._next += 1
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        h, w2 = img.shape[:2]
+        if w2 % 2:
+            raise DatasetError(f"{self.video}: a side-by-side frame of odd width {w2}; expected two halves")
+        if self._maps is None:
+            self._maps = self._rectify_maps(h, w2 // 2)
+        halves = (img[:, :w2 // 2], img[:, w2 // 2:])
+        return tuple(cv2.remap(x, mx, my, cv2.INTER_LINEAR) for x, (mx, my) in zip(halves, self._maps))
+
+
+class StereoVideoFrame:
+    """Frame ``index`` of a side-by-side stereo video, rectified on demand (``load() -> (left, right)``, as
+    :class:`StereoPair`)."""
+
+    def __init__(self, name: str, video: _StereoVideo, index: int) -> None:
+        self.name, self._video, self.index = name, video, index
+
+    def __repr__(self) -> str:
+        return f"StereoVideoFrame({self.name!r})"
+
+    def load(self):
+        return self._video.frame(self.index)
+
+
+def read_calibration(path: Path | str) -> dict:
+    """``{"M1", "D1", "M2", "D2", "R", "T"}`` float64 arrays from an OpenCV FileStorage file (YAML, XML or
+    JSON, as SurgT / SCARED ship them); raises :class:`~compare.datasets.io.DatasetError` naming the file
+    and what it lacks."""
+    path = Path(path)
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except cv2.error as e:
+        raise DatasetError(f"{path}: not a readable OpenCV FileStorage file ({str(e).strip().splitlines()[-1]})") \
+            from None
+    if not fs.isOpened():
+        raise DatasetError(f"{path}: not a readable OpenCV FileStorage file")
+    shapes = {"M1": (3, 3), "D1": None, "M2": (3, 3), "D2": None, "R": (3, 3), "T": (3,)}
+    out = {}
+    try:
+        for key, shape in shapes.items():
+            node = fs.getNode(key)
+            m = None if node.empty() else node.mat()
+            if m is None:
+                raise DatasetError(f"{path}: no matrix {key} (expected M1, D1, M2, D2, R, T, as OpenCV's "
+                                   "stereoCalibrate names them)")
+            m = np.asarray(m, np.float64)
+            if key == "T" or key.startswith("D"):
+                m = m.reshape(-1)
+            if (shape is not None and m.shape != shape) or (key.startswith("D") and m.size not in (4, 5, 8, 12, 14)) \
+                    or not np.isfinite(m).all():
+                raise DatasetError(f"{path}: {key} of shape {m.shape} is not a usable "
+                                   f"{'distortion vector' if key.startswith('D') else 'x'.join(map(str, shape))} "
+                                   "matrix of finite numbers")
+            out[key] = m
+    finally:
+        fs.release()
+    return out
+
+
+def _read_video(root: Path) -> Optional[list]:
+    """The video layout's pairs under ``root``, or None where it has no calibration file."""
+    calib = next((root / n for n in CALIBRATION_NAMES if (root / n).is_file()), None)
+    if calib is None:
+        return None
+    videos = sorted(p for p in root.iterdir() if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES)
+    if not videos:
+        raise DatasetError(f"{root}: {calib.name} but no video ({', '.join(VIDEO_SUFFIXES)}) beside it")
+    if len(videos) > 1:
+        _log.warning("%s: several videos, using %s", root, videos[0].name)
+    video = _StereoVideo(videos[0], read_calibration(calib))
+    n = video.count()
+    if n == 0:
+        raise DatasetError(f"{videos[0]}: no frames could be decoded")
+    return [StereoVideoFrame(f"{videos[0].name} {i:04d}", video, i) for i in range(n)]
+
+
 def _images(folder: Path) -> dict:
     """``{stem: path}`` of the images in ``folder``; of two with one stem (``0000.png``, ``0000.jpg``) the first
     in name order, with a warning."""
@@ -60,32 +207,47 @@ def _images(folder: Path) -> dict:
     return out
 
 
-def read_stereo(root: Path | str, name: Optional[str] = None) -> Dataset:
-    """List the rectified stereo pairs ``left/NAME`` / ``right/NAME`` under ``root``.
+def read_stereo(root: Path | str, name: Optional[str] = None, layout: Optional[str] = None) -> Dataset:
+    """List the stereo pairs under ``root``: rectified ``left/NAME`` / ``right/NAME``, or the frames of a
+    side-by-side video with its calibration (see the module docstring).
 
     Parameters
     ----------
     root : path-like
-        A folder holding ``left/`` and ``right/``.
+        A folder holding ``left/`` and ``right/``, or a video and ``calibration.yaml``.
     name : str, optional
         Dataset name; default ``"stereo"``.
+    layout : {None, "pairs", "video"}
+        Which layout to read; None: the image pairs where ``root`` has ``left/`` or ``right/``, else the video.
 
     Returns
     -------
     Dataset
-        ``kind="stereo"``, ``family="stereo"``; pair names the file stems, sorted. A left image without a
-        right one (or the reverse) is skipped with a warning.
+        ``kind="stereo"``, ``family="stereo"``; pair names the file stems, sorted (a left image without a
+        right one, or the reverse, is skipped with a warning), or ``"VIDEO FRAME"``.
 
     Raises
     ------
     DatasetError
-        When ``left/`` or ``right/`` is missing or no name is in both.
+        When ``left/`` or ``right/`` is missing or no name is in both; for a video, no calibration file, an
+        unreadable one (naming what it lacks), no video, or one that decodes no frame.
     """
     root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: stereo folder not found")
+    if layout not in (None, "pairs", "video"):
+        raise ValueError(f"layout: expected None, 'pairs' or 'video', got {layout!r}")
     folders = {side: root / side for side in ("left", "right")}
+    if layout == "video" or (layout is None and not any(f.is_dir() for f in folders.values())):
+        video = _read_video(root)
+        if video is not None:
+            return Dataset(name or "stereo", "stereo", "stereo", root, video)
+        if layout == "video":
+            raise DatasetError(f"{root}: no calibration file ({', '.join(CALIBRATION_NAMES)}) for a stereo video")
     for side, folder in folders.items():
         if not folder.is_dir():
-            raise DatasetError(f"{root}: no {side}/ folder (rectified stereo pairs: left/NAME and right/NAME)")
+            raise DatasetError(f"{root}: no {side}/ folder (rectified stereo pairs: left/NAME and right/NAME; or a "
+                               f"side-by-side video and {CALIBRATION_NAMES[0]})")
     left, right = _images(folders["left"]), _images(folders["right"])
     alone = sorted(set(left) ^ set(right))
     if alone:
@@ -96,3 +258,19 @@ def read_stereo(root: Path | str, name: Optional[str] = None) -> Dataset:
         raise DatasetError(f"{root}: no image name in both left/ and right/ "
                            f"({', '.join(IMAGE_SUFFIXES)})")
     return Dataset(name or "stereo", "stereo", "stereo", root, pairs)
+
+
+def read_stereo_sets(root: Path | str) -> list:
+    """What ``--stereo ROOT`` reads: :func:`read_stereo` of ``root``, and where it holds both layouts (as the
+    SurgT sample does), each: ``[pairs "stereo", video "stereo_video"]``. Raises as :func:`read_stereo`."""
+    root = Path(root)
+    first = read_stereo(root)
+    has_video = first.items and isinstance(first.items[0], StereoPair) and any(
+        (root / n).is_file() for n in CALIBRATION_NAMES)
+    if not has_video:
+        return [first]
+    try:
+        return [first, read_stereo(root, "stereo_video", layout="video")]
+    except DatasetError as e:
+        _log.warning("%s; the image pairs are read alone", e)
+        return [first]

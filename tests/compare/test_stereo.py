@@ -9,7 +9,7 @@ import pytest
 from compare.__main__ import main
 from compare.diff import main as diff_main
 from compare.benchmark import evaluate, load_methods
-from compare.datasets import DatasetError, read_stereo
+from compare.datasets import DatasetError, read_stereo, read_stereo_sets
 from compare.metrics import epipolar_error, stereo_summary
 from compare.protocols import run_stereo_pair, stereo_margin
 from .helpers import SHARED_DATA, shifted, textured
@@ -159,7 +159,7 @@ def test_a_bad_stereo_root_is_reported_and_the_run_goes_on(tmp_path, capsys):
     assert main(["--stereo", str(tmp_path / "missing"), "--stereo", str(root), "--methods", "dis", "--points",
                  "50", "--out", str(tmp_path / "out"), "--no-progress"]) == 0
     err = capsys.readouterr().err
-    assert "--stereo" in err and "missing" in err and "no left/ folder" in err
+    assert "--stereo" in err and "missing: stereo folder not found" in err
 
 
 @pytest.mark.skipif(not (SHARED_DATA / "surgical" / "surgt_labelling_stereo_sample").is_dir(),
@@ -171,3 +171,84 @@ def test_reads_the_shared_surgical_stereo_pairs():
     assert left.shape == (1024, 1280, 3)
     margin = stereo_margin(*(cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (left, right)))
     assert 80 < margin < 100  # PROVENANCE.md: disparities of about 72 to 91 px
+    pairs, video = read_stereo_sets(SHARED_DATA / "surgical" / "surgt_labelling_stereo_sample")
+    assert pairs.name == "stereo" and [p.name for p in video.items] == [f"video.mp4 {i:04d}" for i in range(10)]
+    left, right = video.items[0].load()  # (2560x1024 side by side, rectified by calibration.yaml)
+    assert left.shape == right.shape == (1024, 1280, 3)
+    margin = stereo_margin(*(cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (left, right)))
+    assert 60 < margin < 100  # PROVENANCE.md: disparity about 74 px at frame 0
+
+
+def _write_video(root, disparity=12.0, n=3, size=(96, 128), T=(-1.0, 0.0, 0.0), calibration=True):
+    """A side-by-side video of ``n`` frames (left half the left view; the right view moved left by
+    ``disparity`` px) and a calibration of two ideal cameras side by side (rectification leaves them as they are)."""
+    root.mkdir(parents=True, exist_ok=True)
+    h, w = size
+    writer = cv2.VideoWriter(str(root / "clip.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (2 * w, h))
+    assert writer.isOpened()
+    for i in range(n):
+        left = textured(i, h, w)
+        writer.write(np.hstack([left, shifted(left, -disparity, 0.0)]))
+    writer.release()
+    if calibration:
+        fs = cv2.FileStorage(str(root / "calibration.yaml"), cv2.FILE_STORAGE_WRITE)
+        M = np.array([[100.0, 0, (w - 1) / 2], [0, 100.0, (h - 1) / 2], [0, 0, 1]])
+        for key, value in (("M1", M), ("D1", np.zeros((1, 5))), ("M2", M), ("D2", np.zeros((1, 5))),
+                           ("R", np.eye(3)), ("T", np.array([T]))):
+            fs.write(key, value)
+        fs.release()
+
+
+def test_a_side_by_side_video_with_its_calibration_is_split_and_rectified(tmp_path):
+    _write_video(tmp_path / "v")
+    ds = read_stereo(tmp_path / "v")
+    assert ds.kind == "stereo" and [p.name for p in ds.items] == ["clip.avi 0000", "clip.avi 0001", "clip.avi 0002"]
+    left, right = ds.items[2].load()
+    assert left.shape == right.shape == (96, 128, 3)
+    # ideal cameras side by side: the rectified views are the halves themselves (but for JPEG's and remap's loss)
+    assert np.abs(left.astype(int) - textured(2, 96, 128)).mean() < 3
+    assert np.abs(ds.items[0].load()[0].astype(int) - textured(0, 96, 128)).mean() < 3  # decoded again from 0
+    methods, _ = load_methods(["klt"])
+    (res,), failed = evaluate([ds], methods, points=100, progress=False)
+    assert not failed and res.n_items == 3 and res.metrics["epipolar"]["klt"]["epi1"] > 0.8
+
+
+@pytest.mark.parametrize("problem, match", [
+    ("no-video", "calibration.yaml but no video"),
+    ("missing-key", "no matrix T"),
+    ("bad-shape", "R of shape"),
+    ("vertical", "one above the other"),
+    ("swapped", "the left half is the right camera"),
+])
+def test_a_video_layout_problem_is_named(tmp_path, problem, match):
+    root = tmp_path / "v"
+    _write_video(root, n=1, T=(0.0, -1.0, 0.0) if problem == "vertical" else (1.0, 0.0, 0.0) if problem == "swapped"
+                 else (-1.0, 0.0, 0.0))
+    if problem == "no-video":
+        (root / "clip.avi").unlink()
+    if problem in ("missing-key", "bad-shape"):
+        fs = cv2.FileStorage(str(root / "calibration.yaml"), cv2.FILE_STORAGE_WRITE)
+        for key in ("M1", "D1", "M2", "D2") + (("R",) if problem == "missing-key" else ()):
+            fs.write(key, np.eye(3) if key.startswith("M") or key == "R" else np.zeros((1, 5)))
+        if problem == "bad-shape":
+            fs.write("R", np.eye(2))
+            fs.write("T", np.array([[-1.0, 0, 0]]))
+        fs.release()
+    with pytest.raises(DatasetError, match=match):
+        ds = read_stereo(root)
+        ds.items[0].load()
+
+
+def test_a_folder_with_both_layouts_gives_both_sets(tmp_path, caplog):
+    _write_pair(tmp_path, "0000")
+    _write_video(tmp_path, n=2)
+    pairs, video = read_stereo_sets(tmp_path)
+    assert (pairs.name, [p.name for p in pairs.items]) == ("stereo", ["0000"])
+    assert (video.name, [p.name for p in video.items]) == ("stereo_video", ["clip.avi 0000", "clip.avi 0001"])
+    assert [d.name for d in read_stereo_sets(tmp_path / "left" / "..")] == ["stereo", "stereo_video"]
+    (tmp_path / "clip.avi").unlink()  # a calibration without its video: the pairs alone, and a warning
+    with caplog.at_level(logging.WARNING, logger="compare"):
+        assert [d.name for d in read_stereo_sets(tmp_path)] == ["stereo"]
+    assert "no video" in caplog.text
+    with pytest.raises(ValueError, match="layout"):
+        read_stereo(tmp_path, layout="both")
