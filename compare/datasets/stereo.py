@@ -64,23 +64,31 @@ class StereoPair:
 
 class _StereoVideo:
     """A side-by-side stereo video and its calibration: frames decoded in order (one kept at a time) and
-    rectified with maps made from the calibration at the first frame."""
+    rectified with maps made from the calibration by :meth:`count`."""
 
     def __init__(self, video: Path, calibration: dict) -> None:
         self.video, self.calibration = video, calibration
         self._cap, self._next, self._maps = None, 0, None
 
     def count(self) -> int:
-        """The frames OpenCV decodes (their headers' counts are not trusted)."""
+        """The frames OpenCV decodes (their headers' counts are not trusted); makes the rectification maps
+        (raises :class:`~compare.datasets.io.DatasetError` where the calibration cannot rectify the frames)."""
         cap = cv2.VideoCapture(str(self.video))
         if not cap.isOpened():
             raise DatasetError(f"{self.video}: OpenCV cannot open the video")
         n = 0
         try:
-            while cap.grab():
+            ok, first = cap.read()
+            while ok:
                 n += 1
+                ok = cap.grab()
         finally:
             cap.release()
+        if n:  # the rectification, made now: a calibration it cannot use ends the set before any pair
+            h, w2 = first.shape[:2]
+            if w2 % 2:
+                raise DatasetError(f"{self.video}: a side-by-side frame of odd width {w2}; expected two halves")
+            self._maps = self._rectify_maps(h, w2 // 2)
         return n
 
     def _rectify_maps(self, h: int, w: int):
@@ -119,10 +127,8 @@ class _StereoVideo:
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         h, w2 = img.shape[:2]
-        if w2 % 2:
-            raise DatasetError(f"{self.video}: a side-by-side frame of odd width {w2}; expected two halves")
-        if self._maps is None:
-            self._maps = self._rectify_maps(h, w2 // 2)
+        if self._maps is None or self._maps[0][0].shape != (h, w2 // 2) or w2 % 2:
+            raise DatasetError(f"{self.video}: frame {i} is {w2}x{h}, unlike the first")
         halves = (img[:, :w2 // 2], img[:, w2 // 2:])
         return tuple(cv2.remap(x, mx, my, cv2.INTER_LINEAR) for x, (mx, my) in zip(halves, self._maps))
 

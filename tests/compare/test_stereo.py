@@ -234,9 +234,8 @@ def test_a_video_layout_problem_is_named(tmp_path, problem, match):
             fs.write("R", np.eye(2))
             fs.write("T", np.array([[-1.0, 0, 0]]))
         fs.release()
-    with pytest.raises(DatasetError, match=match):
-        ds = read_stereo(root)
-        ds.items[0].load()
+    with pytest.raises(DatasetError, match=match):  # when the set is read, before any pair
+        read_stereo(root)
 
 
 def test_a_folder_with_both_layouts_gives_both_sets(tmp_path, caplog):
