@@ -176,7 +176,7 @@ def test_reads_the_shared_surgical_stereo_pairs():
     left, right = video.items[0].load()  # (2560x1024 side by side, rectified by calibration.yaml)
     assert left.shape == right.shape == (1024, 1280, 3)
     margin = stereo_margin(*(cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (left, right)))
-    assert 60 < margin < 100  # PROVENANCE.md: disparity about 74 px at frame 0
+    assert 74 < margin < 250  # PROVENANCE.md: disparity about 74 px at frame 0 (the median: nearer tissue has more)
 
 
 def _write_video(root, disparity=12.0, n=3, size=(96, 128), T=(-1.0, 0.0, 0.0), calibration=True):
