@@ -63,32 +63,37 @@ class StereoPair:
 
 
 class _StereoVideo:
-    """A side-by-side stereo video and its calibration: frames decoded in order (one kept at a time) and
-    rectified with maps made from the calibration by :meth:`count`."""
+    """A side-by-side stereo video and its calibration: frames decoded in order (one kept at a time, the
+    capture released after the last) and rectified with maps made from the calibration by :meth:`count`."""
 
     def __init__(self, video: Path, calibration: dict) -> None:
         self.video, self.calibration = video, calibration
-        self._cap, self._next, self._maps = None, 0, None
+        self._cap, self._next, self._maps, self._frames, self._failed = None, 0, None, 0, None
 
     def count(self) -> int:
-        """The frames OpenCV decodes (their headers' counts are not trusted); makes the rectification maps
-        (raises :class:`~compare.datasets.io.DatasetError` where the calibration cannot rectify the frames)."""
+        """The frames OpenCV decodes up to the first it cannot (a header that counts more gets a warning);
+        makes the rectification maps (raises :class:`~compare.datasets.io.DatasetError` where the
+        calibration cannot rectify the frames)."""
         cap = cv2.VideoCapture(str(self.video))
         if not cap.isOpened():
             raise DatasetError(f"{self.video}: OpenCV cannot open the video")
         n = 0
         try:
+            header = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
             ok, first = cap.read()
             while ok:
                 n += 1
                 ok = cap.grab()
         finally:
             cap.release()
+        if 0 < n < header:
+            _log.warning("%s: %d frames decode, its header counts %d; the first %d are read", self.video, n, header, n)
         if n:  # the rectification, made now: a calibration it cannot use ends the set before any pair
             h, w2 = first.shape[:2]
             if w2 % 2:
                 raise DatasetError(f"{self.video}: a side-by-side frame of odd width {w2}; expected two halves")
             self._maps = self._rectify_maps(h, w2 // 2)
+        self._frames = n
         return n
 
     def _rectify_maps(self, h: int, w: int):
@@ -108,22 +113,32 @@ class _StereoVideo:
         return [cv2.initUndistortRectifyMap(c[m], c[d], r, p, (w, h), cv2.CV_32FC1)
                 for m, d, r, p in (("M1", "D1", R1, P1), ("M2", "D2", R2, P2))]
 
+    def _release(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+        self._cap = None
+
     def frame(self, i: int):
         """Frame ``i`` rectified: ``(left, right)`` ``(H, W / 2, 3)`` uint8 BGR."""
+        if self._failed is not None and i >= self._failed:
+            raise DatasetError(f"{self.video}: frame {self._failed} could not be decoded, so neither can frame {i} "
+                               "after it" if i > self._failed else f"{self.video}: frame {i} could not be decoded")
         if self._cap is None or i < self._next:
-            if self._cap is not None:
-                self._cap.release()
+            self._release()
             self._cap, self._next = cv2.VideoCapture(str(self.video)), 0
             if not self._cap.isOpened():
+                self._cap = None
                 raise DatasetError(f"{self.video}: OpenCV cannot open the video")
         img = None
         while self._next <= i:
             ok, img = self._cap.read()
             if not ok:
-                self._cap.release()
-                self._cap = None
-                raise DatasetError(f"{self.video}: frame {i} could not be decoded")
+                self._release()
+                self._failed = self._next
+                raise DatasetError(f"{self.video}: frame {self._next} could not be decoded")
             self._next += 1
+        if self._next >= self._frames:  # the last frame: nothing more to decode
+            self._release()
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         h, w2 = img.shape[:2]
@@ -149,33 +164,47 @@ class StereoVideoFrame:
 
 def read_calibration(path: Path | str) -> dict:
     """``{"M1", "D1", "M2", "D2", "R", "T"}`` float64 arrays from an OpenCV FileStorage file (YAML, XML or
-    JSON, as SurgT / SCARED ship them); raises :class:`~compare.datasets.io.DatasetError` naming the file
-    and what it lacks."""
+    JSON, as SurgT / SCARED ship them; ``K1``, ``K2`` are taken for ``M1``, ``M2``, as some tools name them;
+    an empty distortion vector is no distortion, a 3-vector ``R`` a rotation vector); raises
+    :class:`~compare.datasets.io.DatasetError` naming the file and what is wrong."""
     path = Path(path)
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as e:
-        raise DatasetError(f"{path}: not a readable OpenCV FileStorage file ({str(e).strip().splitlines()[-1]})") \
+    except (cv2.error, SystemError) as e:  # (OpenCV 5 raises a parse error as SystemError from cv2.error)
+        cause = e.__cause__ if isinstance(e, SystemError) and e.__cause__ is not None else e
+        raise DatasetError(f"{path}: not a readable OpenCV FileStorage file "
+                           f"({str(cause).strip().splitlines()[-1] if str(cause).strip() else type(cause).__name__})") \
             from None
     if not fs.isOpened():
         raise DatasetError(f"{path}: not a readable OpenCV FileStorage file")
-    shapes = {"M1": (3, 3), "D1": None, "M2": (3, 3), "D2": None, "R": (3, 3), "T": (3,)}
+    wanted = {"M1": "3x3 matrix", "D1": "distortion vector", "M2": "3x3 matrix", "D2": "distortion vector",
+              "R": "3x3 matrix", "T": "3-vector"}
     out = {}
     try:
-        for key, shape in shapes.items():
-            node = fs.getNode(key)
-            m = None if node.empty() else node.mat()
-            if m is None:
+        for key, what in wanted.items():
+            names = (key, "K" + key[1]) if key.startswith("M") else (key,)
+            node = next((fs.getNode(k) for k in names if not fs.getNode(k).empty()), None)
+            if node is None:
                 raise DatasetError(f"{path}: no matrix {key} (expected M1, D1, M2, D2, R, T, as OpenCV's "
                                    "stereoCalibrate names them)")
+            try:
+                m = node.mat()
+            except cv2.error:
+                m = None
+            if m is None:
+                raise DatasetError(f"{path}: {key} is not an OpenCV matrix (!!opencv-matrix, or its XML / JSON form)")
             m = np.asarray(m, np.float64)
             if key == "T" or key.startswith("D"):
                 m = m.reshape(-1)
-            if (shape is not None and m.shape != shape) or (key.startswith("D") and m.size not in (4, 5, 8, 12, 14)) \
-                    or not np.isfinite(m).all():
-                raise DatasetError(f"{path}: {key} of shape {m.shape} is not a usable "
-                                   f"{'distortion vector' if key.startswith('D') else 'x'.join(map(str, shape))} "
-                                   "matrix of finite numbers")
+            if key.startswith("D") and m.size == 0:
+                m = np.zeros(5)
+            if key == "R" and m.size == 3 and np.isfinite(m).all():  # a rotation vector (Rodrigues)
+                m = cv2.Rodrigues(m.reshape(3, 1))[0]
+            ok = m.size in (4, 5, 8, 12, 14) if key.startswith("D") else m.shape == ((3,) if key == "T" else (3, 3))
+            if not ok:
+                raise DatasetError(f"{path}: {key} of shape {m.shape}; expected a {what}")
+            if not np.isfinite(m).all():
+                raise DatasetError(f"{path}: {key} holds a value that is not finite")
             out[key] = m
     finally:
         fs.release()

@@ -9,7 +9,7 @@ import pytest
 from compare.__main__ import main
 from compare.diff import main as diff_main
 from compare.benchmark import evaluate, load_methods
-from compare.datasets import DatasetError, read_stereo, read_stereo_sets
+from compare.datasets import DatasetError, read_calibration, read_stereo, read_stereo_sets
 from compare.metrics import epipolar_error, stereo_summary
 from compare.protocols import run_stereo_pair, stereo_margin
 from .helpers import SHARED_DATA, shifted, textured
@@ -114,6 +114,7 @@ def test_evaluate_and_the_command_report_the_stereo_set(tmp_path, capsys):
     assert figure.shape[1] >= 256 and figure.shape[0] / figure.shape[1] == pytest.approx(2 * 192 / 256, rel=0.01)
     q = res.qualitative
     np.testing.assert_array_equal(q.errors["dis"], epipolar_error(q.p0, q.pred["dis"]))
+    assert (q.errors["dis"] <= 1).mean() > 0.5  # most on their row at the known disparity
     assert q.what == "of the epipolar line"
     assert diff_main([str(out), str(out)]) == 0  # compare.diff reads the stereo figures
     table = capsys.readouterr().out
@@ -177,23 +178,37 @@ def test_reads_the_shared_surgical_stereo_pairs():
     assert left.shape == right.shape == (1024, 1280, 3)
     margin = stereo_margin(*(cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (left, right)))
     assert 74 < margin < 250  # PROVENANCE.md: disparity about 74 px at frame 0 (the median: nearer tissue has more)
+    dy, d = _sift_rows(left, right)  # rectified: on their rows, to the left (raw halves: most are not)
+    assert abs(np.median(dy)) < 0.5 and ((np.abs(dy) <= 2) & (d > 0)).mean() > 0.9
 
 
-def _write_video(root, disparity=12.0, n=3, size=(96, 128), T=(-1.0, 0.0, 0.0), calibration=True):
+def _sift_rows(left, right):
+    """Row offsets and disparities of the SIFT matches (Lowe's ratio 0.75) of a pair."""
+    sift = cv2.SIFT_create(2000)
+    (k1, d1), (k2, d2) = (sift.detectAndCompute(cv2.cvtColor(x, cv2.COLOR_BGR2GRAY), None) for x in (left, right))
+    m = [a for a, b in cv2.BFMatcher().knnMatch(d1, d2, k=2) if a.distance < 0.75 * b.distance]
+    p1 = np.float32([k1[a.queryIdx].pt for a in m])
+    p2 = np.float32([k2[a.trainIdx].pt for a in m])
+    return p2[:, 1] - p1[:, 1], p1[:, 0] - p2[:, 0]
+
+
+def _write_video(root, disparity=12.0, n=3, size=(96, 128), T=(-1.0, 0.0, 0.0), calibration=True, dy=0.0):
     """A side-by-side video of ``n`` frames (left half the left view; the right view moved left by
-    ``disparity`` px) and a calibration of two ideal cameras side by side (rectification leaves them as they are)."""
+    ``disparity`` px and down by ``dy``) and a calibration of two ideal cameras side by side, the right one's
+    principal point ``dy`` lower (rectification brings the rows together)."""
     root.mkdir(parents=True, exist_ok=True)
     h, w = size
     writer = cv2.VideoWriter(str(root / "clip.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (2 * w, h))
     assert writer.isOpened()
     for i in range(n):
         left = textured(i, h, w)
-        writer.write(np.hstack([left, shifted(left, -disparity, 0.0)]))
+        writer.write(np.hstack([left, shifted(left, -disparity, dy)]))
     writer.release()
     if calibration:
         fs = cv2.FileStorage(str(root / "calibration.yaml"), cv2.FILE_STORAGE_WRITE)
         M = np.array([[100.0, 0, (w - 1) / 2], [0, 100.0, (h - 1) / 2], [0, 0, 1]])
-        for key, value in (("M1", M), ("D1", np.zeros((1, 5))), ("M2", M), ("D2", np.zeros((1, 5))),
+        M2 = M + np.array([[0, 0, 0], [0, 0, dy], [0, 0, 0]])
+        for key, value in (("M1", M), ("D1", np.zeros((1, 5))), ("M2", M2), ("D2", np.zeros((1, 5))),
                            ("R", np.eye(3)), ("T", np.array([T]))):
             fs.write(key, value)
         fs.release()
@@ -211,6 +226,95 @@ def test_a_side_by_side_video_with_its_calibration_is_split_and_rectified(tmp_pa
     methods, _ = load_methods(["klt"])
     (res,), failed = evaluate([ds], methods, points=100, progress=False)
     assert not failed and res.n_items == 3 and res.metrics["epipolar"]["klt"]["epi1"] > 0.8
+
+
+def test_the_rectification_brings_the_rows_together(tmp_path):
+    # (with ideal cameras alone, a rectification that did nothing passed)
+    _write_video(tmp_path / "v", n=1, dy=6.0, size=(120, 160))
+    left, right = read_stereo(tmp_path / "v").items[0].load()
+    dy, d = _sift_rows(left, right)
+    assert len(dy) > 20 and abs(np.median(dy)) < 0.5 and np.median(d) > 8
+    raw = cv2.VideoCapture(str(tmp_path / "v" / "clip.avi")).read()[1]
+    dy_raw, _ = _sift_rows(raw[:, :160], raw[:, 160:])
+    assert abs(np.median(dy_raw) - 6) < 0.5  # the halves as written: 6 px apart
+
+
+def test_calibration_files_in_each_form_and_their_problems(tmp_path):
+    M = [[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]]
+    for ext in ("yaml", "xml", "json"):
+        path = tmp_path / f"c.{ext}"
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        for key, value in (("K1", M), ("D1", np.zeros((1, 4))), ("K2", M), ("D2", np.zeros((8, 1))),
+                           ("R", np.zeros((3, 1))), ("T", np.array([[-1.0], [0], [0]]))):
+            fs.write(key, np.array(value))
+        fs.release()
+        c = read_calibration(path)  # K1 / K2 for M1 / M2, 4 and 8 coefficients, a rotation vector, a 3x1 T
+        assert c["M1"].shape == (3, 3) and c["D1"].size == 4 and c["D2"].size == 8
+        np.testing.assert_allclose(c["R"], np.eye(3), atol=1e-12)
+        assert c["T"].shape == (3,)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("%YAML:1.0\n---\nM1: [1, 2\n")
+    with pytest.raises(DatasetError, match="bad.yaml: not a readable OpenCV FileStorage file"):
+        read_calibration(bad)
+    bad.write_text("%YAML:1.0\n---\nM1: 3.0\n")
+    with pytest.raises(DatasetError, match="bad.yaml: M1 is not an OpenCV matrix"):
+        read_calibration(bad)
+    fs = cv2.FileStorage(str(bad), cv2.FILE_STORAGE_WRITE)
+    for key in ("M1", "D1", "M2", "D2", "R", "T"):
+        fs.write(key, np.full((3, 3), np.nan) if key == "R" else np.eye(3) if key.startswith("M") else
+                 np.zeros((1, 5)) if key.startswith("D") else np.zeros((1, 3)))
+    fs.release()
+    with pytest.raises(DatasetError, match="R holds a value that is not finite"):
+        read_calibration(bad)
+
+
+def test_a_bad_calibration_beside_image_pairs_leaves_the_pairs_and_the_run(tmp_path, capsys):
+    # (a file OpenCV cannot parse ended the whole run with a SystemError)
+    _write_pair(tmp_path, "0000")
+    _write_video(tmp_path, n=1)
+    (tmp_path / "calibration.yaml").write_text("%YAML:1.0\n---\nM1: [1, 2\n")
+    assert main(["--stereo", str(tmp_path), "--methods", "dis", "--points", "50", "--out", str(tmp_path / "out"),
+                 "--no-progress"]) == 0
+    assert "not a readable OpenCV FileStorage file" in capsys.readouterr().err
+
+
+class _FailingCapture:
+    """cv2.VideoCapture, but read() fails at frame ``bad`` and the header counts two frames more."""
+
+    real = cv2.VideoCapture
+    bad = 1
+
+    def __init__(self, path):
+        self._cap, self._i = self.real(path), 0
+
+    def __getattr__(self, name):
+        return getattr(self._cap, name)
+
+    def get(self, prop):
+        return self._cap.get(prop) + 2 if prop == cv2.CAP_PROP_FRAME_COUNT else self._cap.get(prop)
+
+    def read(self):
+        ok, img = self._cap.read()
+        self._i += 1
+        return (False, None) if self._i - 1 == self.bad else (ok, img)
+
+
+def test_frames_that_do_not_decode_are_named_and_the_capture_is_released(tmp_path, monkeypatch, caplog):
+    _write_video(tmp_path, n=3)
+    with caplog.at_level(logging.WARNING, logger="compare"):
+        monkeypatch.setattr(cv2, "VideoCapture", _FailingCapture)
+        ds = read_stereo(tmp_path)
+    assert len(ds.items) == 3 and "3 frames decode, its header counts 5" in caplog.text
+    ds.items[0].load()
+    with pytest.raises(DatasetError, match="frame 1 could not be decoded"):
+        ds.items[1].load()
+    with pytest.raises(DatasetError, match="frame 1 could not be decoded, so neither can frame 2"):
+        ds.items[2].load()
+    monkeypatch.undo()
+    ok = read_stereo(tmp_path)
+    ok.items[2].load()
+    assert ok.items[2]._video._cap is None  # released after the last frame
+    ok.items[1].load()  # (opened again for an earlier one)
 
 
 @pytest.mark.parametrize("problem, match", [
